@@ -1,0 +1,30 @@
+# Two commands on a fresh machine: `make demo` and `make test`.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+DEMO   ?= demo
+
+.PHONY: demo test install bench clean
+
+# torch first, pinned to the CPU wheel on disk: an unpinned resolution pulls a
+# multi-GB CUDA build. The project itself only asks for torch>=2.1.
+$(BIN)/rubik: pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -c "import torch" 2>/dev/null || $(BIN)/python -m pip install --quiet torch==2.13.0
+	$(BIN)/python -m pip install --quiet -e ".[test,models]"
+	touch $(BIN)/rubik
+
+install: $(BIN)/rubik
+
+demo: install
+	$(BIN)/rubik demo --out $(DEMO)
+
+test: install
+	$(BIN)/python -m pytest -q
+
+bench: install
+	$(BIN)/python benchmarks/run_all.py
+
+clean:
+	rm -rf $(DEMO) .pytest_cache

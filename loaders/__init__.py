@@ -1,0 +1,1 @@
+"""RUBIK loaders: HF datasets, torch Datasets, curriculum sampling, verification. Installed as rubik_dataset.loaders."""

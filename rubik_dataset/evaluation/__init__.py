@@ -1,0 +1,1 @@
+"""Reference evaluator: matchers -> relative poses -> metric scale -> per-pair results -> report."""

@@ -1,0 +1,177 @@
+"""The release format: column names, Arrow types and HF `Features`, in one place.
+
+Builder, loaders, evaluator and the dataset card all read this module, so the
+format has one definition. Matrices are stored as nested lists (3×3 / 4×4
+float64), label maps as lossless PNG (HF `Image`), depth as `.npy` bytes of a
+float16 array (lossless at the 0.05 % level, readable with plain NumPy).
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+
+RELEASE_FORMAT_VERSION = "1.0"
+SUPPORTED_FORMAT_VERSIONS = ("1.0",)
+
+PAIRS_CONFIG = "pairs"
+IMAGES_CONFIG = "images"
+DEPTH_CONFIG = "depth"
+MANIFEST_FILE = "manifest.json"
+BOXES_FILE = "boxes.json"
+CARD_FILE = "README.md"
+
+# Label values of the co-visibility maps (SPEC §2).
+LABEL_OUTSIDE = 0
+LABEL_OCCLUDED = 1
+LABEL_COVISIBLE = 2
+LABEL_NO_DEPTH = 3
+LABEL_NAMES = {0: "outside FoV", 1: "occluded", 2: "co-visible", 3: "no valid depth"}
+
+MAT3 = pa.list_(pa.list_(pa.float64()))
+MAT4 = pa.list_(pa.list_(pa.float64()))
+IMAGE_STRUCT = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+
+
+@dataclass(frozen=True)
+class Column:
+    name: str
+    arrow: pa.DataType
+    hf: object  # the `datasets` feature spec as a YAML-able dict/str, see `hf_features`
+    doc: str
+
+
+def _m(n):
+    return {"array2_d": {"shape": [n, n], "dtype": "float64"}}
+
+
+PAIR_COLUMNS: tuple[Column, ...] = (
+    Column("pair_id", pa.string(), "string", "stable id: first 16 hex of sha1('image1|image2')"),
+    Column("split", pa.string(), "string", "nuScenes split the scene belongs to (test/train/val/custom)"),
+    Column("scene", pa.string(), "string", "nuScenes scene name"),
+    Column("image1", pa.string(), "string", "image 1, path relative to the nuScenes root"),
+    Column("image2", pa.string(), "string", "image 2, path relative to the nuScenes root"),
+    Column("channel1", pa.string(), "string", "camera channel of image 1 (CAM_FRONT, ...)"),
+    Column("channel2", pa.string(), "string", "camera channel of image 2"),
+    Column("timestamp1", pa.int64(), "int64", "capture time of image 1, microseconds (nuScenes)"),
+    Column("timestamp2", pa.int64(), "int64", "capture time of image 2, microseconds"),
+    Column("width1", pa.int32(), "int32", "width of image 1 in pixels (original resolution)"),
+    Column("height1", pa.int32(), "int32", "height of image 1 in pixels"),
+    Column("width2", pa.int32(), "int32", "width of image 2 in pixels"),
+    Column("height2", pa.int32(), "int32", "height of image 2 in pixels"),
+    Column("K1", MAT3, _m(3), "3×3 pinhole intrinsics of image 1 at its original resolution, pixel centre (0,0)"),
+    Column("K2", MAT3, _m(3), "3×3 pinhole intrinsics of image 2"),
+    Column("cam1_from_world", MAT4, _m(4), "4×4 metric pose of camera 1, x_cam = R x_world + t"),
+    Column("cam2_from_world", MAT4, _m(4), "4×4 metric pose of camera 2"),
+    Column("cam2_from_cam1", MAT4, _m(4), "4×4 relative pose T2·inv(T1): x2 = R x1 + t, metres"),
+    Column("overlap_pct", pa.float64(), "float64", "overlap ω in percent (SPEC §3); null if not computed"),
+    Column("scale_ratio", pa.float64(), "float64", "scale ratio δ ≥ 1 (median over co-visible pixels)"),
+    Column("viewpoint_deg", pa.float64(), "float64", "viewpoint angle θ in degrees (median over co-visible pixels)"),
+    Column("overlap_bin", pa.int32(), "int32", "overlap bin 0..4 ([5,20) .. [80,100]); null outside"),
+    Column("scale_bin", pa.int32(), "int32", "scale bin 0..3 ([1,1.5) .. [4,6]); null outside"),
+    Column("angle_bin", pa.int32(), "int32", "angle bin 0..3 ([0,30) .. [120,180]); null outside"),
+    Column("box", pa.int32(), "int32", "difficulty box = the paper's level number 1..33"),
+    Column("covis1", IMAGE_STRUCT, "image", "co-visibility labels of image 1 (uint8 PNG: 0 outside, 1 occluded, 2 co-visible, 3 no depth)"),
+    Column("covis2", IMAGE_STRUCT, "image", "co-visibility labels of image 2"),
+    Column("label_width", pa.int32(), "int32", "width of the label maps (working resolution)"),
+    Column("label_height", pa.int32(), "int32", "height of the label maps"),
+)
+
+IMAGE_COLUMNS: tuple[Column, ...] = (
+    Column("image", pa.string(), "string", "image path relative to the nuScenes root"),
+    Column("scene", pa.string(), "string", "scene name"),
+    Column("channel", pa.string(), "string", "camera channel"),
+    Column("timestamp", pa.int64(), "int64", "capture time, microseconds"),
+    Column("width", pa.int32(), "int32", "width in pixels"),
+    Column("height", pa.int32(), "int32", "height in pixels"),
+    Column("K", MAT3, _m(3), "3×3 intrinsics at the original resolution"),
+    Column("cam_from_world", MAT4, _m(4), "4×4 lifted metric 6-DoF pose"),
+    Column("lift_residual_m", pa.float64(), "float64", "planar residual of the Sim(3) fit, metres"),
+)
+
+DEPTH_COLUMNS: tuple[Column, ...] = (
+    Column("image", pa.string(), "string", "image path relative to the nuScenes root"),
+    Column("depth", pa.binary(), "binary", ".npy bytes of a float16 H×W z-depth map in metres, 0 = unknown"),
+    Column("depth_width", pa.int32(), "int32", "width of the depth map"),
+    Column("depth_height", pa.int32(), "int32", "height of the depth map"),
+    Column("K_depth", MAT3, _m(3), "intrinsics rescaled to the depth map (SPEC §1)"),
+    Column("provider", pa.string(), "string", "depth provider and its configuration key"),
+)
+
+CONFIG_COLUMNS = {PAIRS_CONFIG: PAIR_COLUMNS, IMAGES_CONFIG: IMAGE_COLUMNS, DEPTH_CONFIG: DEPTH_COLUMNS}
+
+
+def arrow_schema(config: str = PAIRS_CONFIG) -> pa.Schema:
+    return pa.schema([pa.field(c.name, c.arrow) for c in CONFIG_COLUMNS[config]])
+
+
+def hf_features_yaml(config: str = PAIRS_CONFIG) -> list[dict]:
+    """`dataset_info.features` entries for the card's YAML front matter."""
+    return [{"name": c.name, "dtype": c.hf} for c in CONFIG_COLUMNS[config]]
+
+
+def hf_features(config: str = PAIRS_CONFIG):
+    """The same columns as a `datasets.Features` object."""
+    import datasets
+
+    return datasets.Features.from_dict(
+        {c.name: ({"_type": "Image"} if c.hf == "image"
+                  else {"_type": "Array2D", "shape": tuple(c.hf["array2_d"]["shape"]), "dtype": "float64"}
+                  if isinstance(c.hf, dict)
+                  else {"_type": "Value", "dtype": c.hf})
+         for c in CONFIG_COLUMNS[config]})
+
+
+def make_pair_id(image1: str, image2: str) -> str:
+    """Stable pair id from the two image paths (order matters)."""
+    return hashlib.sha1(f"{image1}|{image2}".encode()).hexdigest()[:16]
+
+
+def encode_labels_png(labels: np.ndarray) -> dict:
+    """uint8 H×W label map -> HF Image struct value (lossless PNG)."""
+    from PIL import Image
+
+    labels = np.asarray(labels)
+    if labels.dtype != np.uint8 or labels.ndim != 2:
+        raise ValueError(f"label map must be a 2-D uint8 array, got {labels.dtype} {labels.shape}")
+    buf = io.BytesIO()
+    Image.fromarray(labels, mode="L").save(buf, format="PNG", optimize=False, compress_level=6)
+    return {"bytes": buf.getvalue(), "path": None}
+
+
+def decode_labels_png(value) -> np.ndarray:
+    """HF Image struct value, PNG bytes or a PIL image -> uint8 H×W array."""
+    from PIL import Image
+
+    if isinstance(value, dict):
+        value = value["bytes"]
+    if isinstance(value, (bytes, bytearray)):
+        value = Image.open(io.BytesIO(value))
+    return np.asarray(value, dtype=np.uint8)
+
+
+def encode_depth(depth: np.ndarray) -> bytes:
+    """float H×W metres (invalid: <=0 / nan / inf) -> .npy bytes of float16, 0 = unknown."""
+    d = np.asarray(depth, dtype=np.float32)
+    d = np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float16)
+    buf = io.BytesIO()
+    np.save(buf, d, allow_pickle=False)
+    return buf.getvalue()
+
+
+def decode_depth(blob: bytes) -> np.ndarray:
+    """.npy bytes -> float32 H×W, NaN where unknown."""
+    d = np.load(io.BytesIO(blob), allow_pickle=False).astype(np.float32)
+    d[~(d > 0)] = np.nan
+    return d
+
+
+def matrix(value, n: int) -> np.ndarray:
+    """A nested-list matrix cell -> float64 n×n array (with a shape check)."""
+    m = np.asarray(value, dtype=np.float64)
+    if m.shape != (n, n):
+        raise ValueError(f"expected a {n}×{n} matrix, got shape {m.shape}")
+    return m
