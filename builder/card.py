@@ -1,0 +1,120 @@
+"""Render a release's README.md (the HF dataset card) from the dataset_card.md template.
+
+The template (top-level `dataset_card.md`, shipped as package data) is Markdown
+with `{{ name }}` placeholders. The YAML front matter is generated here: the
+`configs:` (pairs, images, depth; one split named after the release's split) and
+`dataset_info.features` from `rubik_dataset.schema.hf_features_yaml`, so that
+`datasets.load_dataset(release_dir)` opens the Parquet files with the declared
+features (Array2D matrices, Image label maps).
+"""
+from __future__ import annotations
+
+import re
+
+import yaml
+
+from .. import schema
+from ..resources import dataset_card_template
+
+PLACEHOLDER = re.compile(r"\{\{\s*([a-z_]+)\s*\}\}")
+CONFIGS = (schema.PAIRS_CONFIG, schema.IMAGES_CONFIG, schema.DEPTH_CONFIG)
+
+
+def front_matter(split: str, counts: dict[str, int], version: str) -> str:
+    meta = {
+        "pretty_name": f"RUBIK {version}",
+        "license": "other",
+        "license_name": "nuscenes-terms-of-use",
+        "license_link": "https://www.nuscenes.org/terms-of-use",
+        "language": ["en"],
+        "tags": ["relative-pose-estimation", "image-matching", "co-visibility", "nuscenes", "benchmark", "3d"],
+        "size_categories": [_size_category(counts.get(schema.PAIRS_CONFIG, 0))],
+        "configs": [
+            {"config_name": c, "data_files": [{"split": split, "path": f"data/{c}/{split}-*.parquet"}],
+             **({"default": True} if c == schema.PAIRS_CONFIG else {})}
+            for c in CONFIGS
+        ],
+        "dataset_info": [
+            {"config_name": c, "features": schema.hf_features_yaml(c)}
+            for c in CONFIGS
+        ],
+    }
+    return "---\n" + yaml.safe_dump(meta, sort_keys=False, allow_unicode=True, width=100) + "---\n"
+
+
+def _size_category(n: int) -> str:
+    for hi, name in ((1_000, "n<1K"), (10_000, "1K<n<10K"), (100_000, "10K<n<100K"), (1_000_000, "100K<n<1M")):
+        if n < hi:
+            return name
+    return "1M<n<10M"
+
+
+def box_table(boxes, counts: list[dict]) -> str:
+    """Markdown table: one row per box with its ranges and requested/available/sampled counts."""
+    by_id = {c["box"]: c for c in counts}
+    lines = ["| box | overlap % | scale ratio | viewpoint ° | requested | available | sampled | shortfall |",
+             "|---:|:---:|:---:|:---:|---:|---:|---:|---:|"]
+    for b in sorted(boxes, key=lambda b: b.id):
+        c = by_id.get(b.id, {"requested": 0, "available": 0, "sampled": 0, "shortfall": 0})
+        (o0, o1), (s0, s1), (a0, a1) = b.overlap_range, b.scale_range, b.angle_range
+        lines.append(f"| {b.id} | {o0:g}–{o1:g} | {s0:.1f}–{s1:.1f} | {a0:g}–{a1:g} | {c['requested']} | "
+                     f"{c['available']} | {c['sampled']} | {c['shortfall']} |")
+    return "\n".join(lines)
+
+
+def column_table(config: str) -> str:
+    lines = ["| column | type | meaning |", "|---|---|---|"]
+    for c in schema.CONFIG_COLUMNS[config]:
+        t = "image (PNG)" if c.hf == "image" else (
+            f"float64 {c.hf['array2_d']['shape'][0]}×{c.hf['array2_d']['shape'][1]}" if isinstance(c.hf, dict) else c.hf)
+        lines.append(f"| `{c.name}` | {t} | {c.doc} |")
+    return "\n".join(lines)
+
+
+def render(context: dict, template: str | None = None) -> str:
+    """Template text with every `{{ name }}` replaced; an unknown name is an error."""
+    text = dataset_card_template().read_text() if template is None else template
+    missing = sorted({m.group(1) for m in PLACEHOLDER.finditer(text)} - set(context))
+    if missing:
+        raise ValueError(f"dataset card template: no value for placeholder(s) {missing}")
+    return PLACEHOLDER.sub(lambda m: str(context[m.group(1)]), text)
+
+
+def render_card(*, split: str, counts: dict[str, int], version: str, boxes, box_counts: list[dict],
+                scenes: list[str], config: dict, stats: dict, template: str | None = None) -> str:
+    """The full README.md of a release: YAML front matter + rendered template."""
+    n_pairs = counts.get(schema.PAIRS_CONFIG, 0)
+    short = sum(c["shortfall"] for c in box_counts)
+    ctx = {
+        "version": version,
+        "format_version": schema.RELEASE_FORMAT_VERSION,
+        "split": split,
+        "n_pairs": n_pairs,
+        "n_images": counts.get(schema.IMAGES_CONFIG, 0),
+        "n_boxes": len(tuple(boxes)),
+        "n_scenes": len(scenes),
+        "scenes": ", ".join(f"`{s}`" for s in scenes) if len(scenes) <= 40 else
+                  ", ".join(f"`{s}`" for s in scenes[:40]) + f", … ({len(scenes)} in total, see manifest.json)",
+        "pairs_per_box": config.get("pairs_per_box"),
+        "seed": config.get("seed"),
+        "shortfall": short,
+        "resolution": "×".join(str(x) for x in config.get("resolution") or ()),
+        "depth_provider": config.get("depth"),
+        "n_candidates": stats.get("n_candidates", 0),
+        "n_pairs_total": stats.get("n_pairs_total", 0),
+        "n_eligible": stats.get("n_eligible", 0),
+        "box_table": box_table(boxes, box_counts),
+        "pair_columns": column_table(schema.PAIRS_CONFIG),
+        "image_columns": column_table(schema.IMAGES_CONFIG),
+        "depth_columns": column_table(schema.DEPTH_CONFIG),
+        "config": "```json\n" + _json(config) + "\n```",
+    }
+    body = render(ctx, template)
+    body = re.sub(r"\A---\n.*?\n---\n", "", body, count=1, flags=re.S)  # the template's own front matter, if any
+    return front_matter(split, counts, version) + body
+
+
+def _json(obj) -> str:
+    import json
+
+    return json.dumps(obj, indent=2)

@@ -1,0 +1,348 @@
+"""Vectorised ray casting of the embedded world: RGB, exact z-depth (inf = sky), exact normals.
+
+Geometry is float64 (world.intersect); textures are procedural functions of the
+world position (multi-octave value noise, facade windows with per-window jitter,
+road markings, paving), so every camera sees the same surface texture, which is
+what SIFT/COLMAP need. Octaves finer than about two pixels are faded out
+(`footprint`), a cheap anti-aliasing that keeps distant texture stable between
+frames. Torch on CPU or CUDA; no per-pixel Python.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from . import world as W
+
+Tensor = torch.Tensor
+
+
+# --------------------------------------------------------------------------- noise
+def _hash(ix: Tensor, iy: Tensor, iz: Tensor, seed) -> Tensor:
+    """Deterministic integer hash of lattice points -> [0, 1] (int64 arithmetic, no overflow)."""
+    h = (ix * 73856093) ^ (iy * 19349663) ^ (iz * 83492791) ^ (seed * 2654435761 + 0x5BD1E995)
+    h = h & 0x7FFFFFFF
+    h = ((h ^ (h >> 13)) * 1274126177) & 0x7FFFFFFF
+    h = h ^ (h >> 16)
+    return (h & 0xFFFF).to(torch.float32) / 65535.0
+
+
+def hash_cell(ix: Tensor, iy: Tensor, seed, k: int = 0) -> Tensor:
+    """A uniform [0,1] random value per integer cell (ix, iy) and object seed."""
+    return _hash(ix.long(), iy.long(), torch.full_like(ix.long(), k), seed)
+
+
+def value_noise(x: Tensor, y: Tensor, z: Tensor | None, seed) -> Tensor:
+    """Smooth value noise in [-1, 1] (2-D when z is None)."""
+    xf, yf = torch.floor(x), torch.floor(y)
+    ix, iy = xf.long(), yf.long()
+    fx, fy = x - xf, y - yf
+    wx, wy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
+    if z is None:
+        iz, wz, layers = torch.zeros_like(ix), None, (0,)
+    else:
+        zf = torch.floor(z)
+        iz, fz = zf.long(), z - zf
+        wz, layers = fz * fz * (3 - 2 * fz), (0, 1)
+    out = []
+    for dz in layers:
+        h00 = _hash(ix, iy, iz + dz, seed)
+        h10 = _hash(ix + 1, iy, iz + dz, seed)
+        h01 = _hash(ix, iy + 1, iz + dz, seed)
+        h11 = _hash(ix + 1, iy + 1, iz + dz, seed)
+        a = h00 + (h10 - h00) * wx
+        b = h01 + (h11 - h01) * wx
+        out.append(a + (b - a) * wy)
+    v = out[0] if wz is None else out[0] + (out[1] - out[0]) * wz
+    return 2 * v - 1
+
+
+def fbm(x: Tensor, y: Tensor, seed, freq: float, octaves: int, footprint: Tensor,
+        z: Tensor | None = None, gain: float = 0.55) -> Tensor:
+    """Fractal noise (~[-1, 1]); octaves whose wavelength is under ~2 pixels fade to their mean (0)."""
+    total = torch.zeros_like(x)
+    amp, norm = 1.0, 0.0
+    c, s = math.cos(0.61), math.sin(0.61)  # rotate each octave: no axis-aligned lattice artefacts
+    for k in range(octaves):
+        fade = ((1.0 / freq) / footprint.clamp_min(1e-6) / 2.0 - 1.0).clamp(0, 1)
+        n = value_noise(x * freq, y * freq, None if z is None else z * freq, seed * 31 + k)
+        total = total + amp * fade * n
+        norm += amp
+        x, y = c * x - s * y, s * x + c * y
+        freq *= 2.03
+        amp *= gain
+    return total / norm
+
+
+def _edge_fade(scale: float, footprint: Tensor) -> Tensor:
+    """Weight of a sharp pattern of size `scale` metres: 1 when it spans >= 3 pixels, 0 under 1."""
+    return ((scale / footprint.clamp_min(1e-6) - 1.0) / 2.0).clamp(0, 1)
+
+
+def _rgb(r, g, b, like: Tensor) -> Tensor:
+    return torch.tensor([r, g, b], dtype=torch.float32, device=like.device)
+
+
+# --------------------------------------------------------------------------- materials
+def _ground(world: W.World, P: Tensor, fp: Tensor) -> Tensor:
+    x64, y64 = P[:, 0].double(), P[:, 1].double()
+    cls, dx, dy = world.ground_class(x64, y64)
+    x, y = P[:, 0], P[:, 1]
+    dx, dy = dx.float(), dy.float()
+    n1 = fbm(x, y, 11, 0.08, 4, fp)
+    n2 = fbm(x, y, 12, 1.5, 5, fp)
+    # asphalt: dark grey, repaired patches, fine grain
+    patches = (fbm(x, y, 13, 0.12, 3, fp) > 0.25).float() * _edge_fade(0.5, fp)
+    asphalt = (0.30 + 0.05 * n1 + 0.07 * n2 - 0.05 * patches)[:, None] * _rgb(1.0, 1.0, 1.02, P)
+    # road markings (worn): centre dashes, parking-lane lines, crosswalks next to intersections
+    wear = (0.75 + 0.25 * fbm(x, y, 14, 2.0, 3, fp)).clamp(0, 1)
+    on_x_street = dy < dx  # the nearest street runs along x
+    along = torch.where(on_x_street, x, y)
+    across = torch.where(on_x_street, dy, dx)
+    other = torch.where(on_x_street, dx, dy)
+    lw = _edge_fade(0.12, fp)
+    dash = (across < 0.07) & (torch.remainder(along, 9.0) < 3.2) & (other > W.ROAD_HALF)
+    lane = ((across - W.LANE_WIDTH).abs() < 0.06) & (other > W.ROAD_HALF + W.SIDEWALK)
+    cross_band = (other > W.ROAD_HALF + 0.6) & (other < W.ROAD_HALF + 3.4) & (across < W.ROAD_HALF - 0.3)
+    zebra = cross_band & (torch.remainder(torch.where(on_x_street, y, x), 1.2) < 0.6)
+    paint = ((dash | lane).float() * lw + zebra.float() * _edge_fade(0.6, fp)) * wear
+    paint_col = torch.where(dash[:, None], _rgb(0.85, 0.75, 0.35, P), _rgb(0.86, 0.86, 0.84, P))
+    road = asphalt * (1 - paint[:, None]) + paint_col * paint[:, None]
+    # sidewalk: paving tiles with per-tile tone, grout lines, stains; a bright curb strip
+    tile = 0.6
+    tx, ty = torch.floor(x / tile), torch.floor(y / tile)
+    tone = hash_cell(tx, ty, 21)
+    grout = ((torch.remainder(x, tile) < 0.035) | (torch.remainder(y, tile) < 0.035)).float() * _edge_fade(0.1, fp)
+    d_curb = torch.minimum(dx, dy) - W.ROAD_HALF
+    paving = (0.55 + 0.12 * tone * _edge_fade(tile, fp) + 0.08 * n1 + 0.05 * n2 - 0.15 * grout)
+    paving = torch.where(d_curb < 0.25, 0.72 + 0.05 * n2, paving)
+    side = paving[:, None] * _rgb(1.0, 0.97, 0.92, P)
+    # lots between buildings: grass / gravel mix
+    mix = (0.5 + 0.9 * fbm(x, y, 31, 0.15, 3, fp)).clamp(0, 1)[:, None]
+    grass = (0.35 + 0.15 * fbm(x, y, 32, 3.0, 4, fp))[:, None] * _rgb(0.55, 0.75, 0.35, P)
+    gravel = (0.5 + 0.15 * fbm(x, y, 33, 4.0, 4, fp))[:, None] * _rgb(0.8, 0.75, 0.65, P)
+    lot = mix * grass + (1 - mix) * gravel
+    if world.weather == "rain":
+        road = road * 0.7
+    return torch.where((cls == 0)[:, None], road, torch.where((cls == 1)[:, None], side, lot))
+
+
+_FACADE_PALETTE = [
+    (0.72, 0.42, 0.32), (0.80, 0.76, 0.68), (0.62, 0.62, 0.64), (0.86, 0.80, 0.62), (0.55, 0.35, 0.28),
+    (0.70, 0.72, 0.76), (0.92, 0.90, 0.86), (0.46, 0.50, 0.56), (0.78, 0.58, 0.42), (0.66, 0.70, 0.60),
+]
+_CAR_PALETTE = [(0.75, 0.1, 0.1), (0.1, 0.2, 0.6), (0.85, 0.85, 0.85), (0.1, 0.1, 0.1), (0.5, 0.5, 0.55),
+                (0.8, 0.7, 0.2), (0.2, 0.45, 0.3), (0.6, 0.6, 0.65)]
+
+
+def _facade(world: W.World, P: Tensor, N: Tensor, seed: Tensor, anchor: Tensor, fp: Tensor,
+            emissive: Tensor) -> Tensor:
+    s0 = seed
+    h = [hash_cell(s0, s0 * 0, 7, k) for k in range(6)]
+    pal = torch.tensor(_FACADE_PALETTE, device=P.device)
+    base = pal[(s0 % len(_FACADE_PALETTE)).long()] * (0.85 + 0.3 * h[0])[:, None]
+    roof = N[:, 2].abs() > 0.5
+    u = torch.where(N[:, 1].abs() > N[:, 0].abs(), P[:, 0] - anchor[:, 0], P[:, 1] - anchor[:, 1])
+    v = P[:, 2]
+    floor_h = 2.8 + 0.8 * h[1]
+    spacing = 1.8 + 1.8 * h[2]
+    win_w = spacing * (0.35 + 0.3 * h[3])
+    win_h = floor_h * (0.4 + 0.25 * h[4])
+    g0 = 0.6
+    iu = torch.floor(u / spacing)
+    iv = torch.floor((v - g0) / floor_h)
+    fu = (u - (iu + 0.5) * spacing)
+    fv = (v - g0 - (iv + 0.55) * floor_h)
+    cell = hash_cell(iu + 977 * s0, iv, 41)
+    cell2 = hash_cell(iu + 977 * s0, iv, 42)
+    ww = win_w * (0.9 + 0.2 * cell2)
+    is_win = (fu.abs() < ww / 2) & (fv.abs() < win_h / 2) & (iv >= 1) & (cell > 0.07)
+    frame = is_win & ((fu.abs() > ww / 2 - 0.08) | (fv.abs() > win_h / 2 - 0.08))
+    # shop fronts on the ground floor: wide windows and a coloured sign band
+    shop_cell = hash_cell(torch.floor(u / 5.0) + 977 * s0, s0 * 0, 43)
+    shop = (iv < 1) & (v > 0.3) & (v < 2.4) & (torch.remainder(u, 5.0) > 0.6) & (shop_cell > 0.3)
+    sign = (iv < 1) & (v > 2.55) & (v < 3.1) & (shop_cell > 0.45)
+    wall_n = fbm(u, v, 51, 0.4, 5, fp) + 0.5 * fbm(u, v, 52 + s0 % 7, 3.0, 3, fp)
+    brick = (s0 % 3 == 0)
+    mortar = brick & ((torch.remainder(v, 0.075) < 0.012) |
+                      (torch.remainder(u + 0.125 * (torch.floor(v / 0.075) % 2), 0.25) < 0.012))
+    slab = (iv >= 1) & (torch.remainder(v - g0, floor_h) < 0.18)
+    wall = base * (0.85 + 0.2 * wall_n)[:, None]
+    wall = wall * (1 - 0.25 * (mortar.float() * _edge_fade(0.075, fp)))[:, None]
+    wall = wall * (1 - 0.12 * slab.float() * _edge_fade(0.18, fp))[:, None]
+    glass_t = (0.12 + 0.25 * cell2 + 0.08 * fbm(u, v, 53, 1.0, 2, fp))
+    curtain = (cell > 0.55) & (fv > 0) & (fu.abs() < ww / 2 - 0.15)
+    glass = glass_t[:, None] * _rgb(0.85, 0.95, 1.1, P)
+    glass = torch.where(curtain[:, None], (0.5 + 0.3 * cell)[:, None] * _rgb(0.95, 0.9, 0.8, P), glass)
+    sign_col = torch.stack([hash_cell(torch.floor(u / 5.0), s0, 44 + k) for k in range(3)], -1) * 0.8 + 0.1
+    win_fade = _edge_fade(0.5, fp)[:, None]
+    col = torch.where(is_win[:, None], glass * win_fade + wall * (1 - win_fade), wall)
+    col = torch.where(frame[:, None], (0.8 * win_fade + wall * (1 - win_fade)), col)
+    col = torch.where(shop[:, None], (0.18 + 0.15 * cell2)[:, None] * _rgb(0.9, 1.0, 1.1, P), col)
+    col = torch.where(sign[:, None], sign_col, col)
+    roof_col = (0.42 + 0.08 * fbm(P[:, 0], P[:, 1], 54, 0.5, 5, fp))[:, None] * _rgb(1, 1, 1, P)
+    col = torch.where(roof[:, None], roof_col, col)
+    # lit windows at night (emissive)
+    lit = is_win & (~frame) & (cell2 > 0.45) & ~roof
+    emissive[:] = torch.where(lit[:, None], _rgb(1.0, 0.85, 0.55, P) * (0.6 + 0.4 * cell)[:, None], emissive)
+    return col
+
+
+def _objects(mat: Tensor, P: Tensor, N: Tensor, seed: Tensor, anchor: Tensor, fp: Tensor) -> Tensor:
+    x, y, z = P[:, 0], P[:, 1], P[:, 2]
+    col = torch.zeros_like(P)
+    cars = torch.tensor(_CAR_PALETTE, device=P.device)
+    body = cars[(seed % len(_CAR_PALETTE)).long()] * (0.9 + 0.1 * fbm(x + y, z, 61, 2.0, 3, fp))[:, None]
+    low = (z - anchor[:, 2] < 0.55).float()[:, None]
+    body = body * (1 - 0.55 * low)
+    col = torch.where((mat == W.MAT_CAR)[:, None], body, col)
+    glass = (0.10 + 0.1 * (z - anchor[:, 2]) + 0.04 * fbm(x + y, z, 62, 1.0, 2, fp))[:, None] * _rgb(0.9, 1.0, 1.1, P)
+    col = torch.where((mat == W.MAT_CAR_GLASS)[:, None], glass, col)
+    pole = (0.45 + 0.1 * fbm(x + y, z, 63, 1.0, 4, fp))[:, None] * _rgb(1, 1, 1.05, P)
+    col = torch.where((mat == W.MAT_POLE)[:, None], pole, col)
+    ang = torch.atan2(y - anchor[:, 1], x - anchor[:, 0])
+    bark = (0.3 + 0.12 * fbm(ang * 0.6, z * 1.5, 64, 2.0, 4, fp))[:, None] * _rgb(0.55, 0.4, 0.28, P)
+    col = torch.where((mat == W.MAT_TRUNK)[:, None], bark, col)
+    leaves = (0.3 + 0.25 * fbm(x, y, 65 + seed, 1.2, 5, fp, z=z))[:, None] * _rgb(0.45, 0.7, 0.3, P)
+    col = torch.where((mat == W.MAT_CROWN)[:, None], leaves, col)
+    return col
+
+
+def sky_color(world: W.World, d: Tensor) -> Tensor:
+    dz = d[:, 2].clamp(-1, 1)
+    el = dz.clamp_min(0).sqrt()[:, None]
+    if world.weather == "night":
+        return (0.03 + 0.04 * (1 - el)) * _rgb(0.6, 0.7, 1.0, d)
+    if world.weather in ("rain", "overcast"):
+        horizon, zenith = _rgb(0.72, 0.74, 0.76, d), _rgb(0.55, 0.58, 0.62, d)
+    else:
+        horizon, zenith = _rgb(0.78, 0.85, 0.93, d), _rgb(0.32, 0.52, 0.84, d)
+    col = horizon * (1 - el) + zenith * el
+    k = 1.0 / dz.clamp_min(0.05)  # clouds on a plane far above: soft, low contrast
+    cl = fbm(d[:, 0] * k, d[:, 1] * k, 71, 0.8, 3, torch.full_like(dz, 1e-3))
+    return col + (0.08 * cl.clamp_min(0))[:, None]
+
+
+def shade(world: W.World, hit: W.Hit, o: Tensor, d: Tensor, focal: float) -> Tensor:
+    """Linear RGB in [0, 1] for every ray."""
+    R = d.shape[0]
+    d32 = d.float()
+    rgb = torch.zeros((R, 3), dtype=torch.float32, device=d.device)
+    sky = ~torch.isfinite(hit.t)
+    rgb[sky] = sky_color(world, d32[sky])
+    idx = torch.nonzero(~sky)[:, 0]
+    if len(idx) == 0:
+        return rgb
+    t = hit.t[idx]
+    # world positions relative to nothing: float32 keeps 0.1 mm at a few hundred metres
+    P = (o[idx] + t[:, None] * d[idx]).float()
+    N = hit.normal[idx].float()
+    mat, seed, anchor = hit.mat[idx], hit.seed[idx], hit.anchor[idx].float()
+    cos_i = (N * d32[idx]).sum(-1).abs().clamp_min(0.15)
+    fp = (t.float() / focal) / cos_i  # metres per pixel on the surface
+    albedo = torch.zeros_like(P)
+    emissive = torch.zeros_like(P)
+    g = mat == W.MAT_GROUND
+    if g.any():
+        albedo[g] = _ground(world, P[g], fp[g])
+    f = mat == W.MAT_FACADE
+    if f.any():
+        e = torch.zeros((int(f.sum()), 3), device=P.device)
+        albedo[f] = _facade(world, P[f], N[f], seed[f], anchor[f], fp[f], e)
+        emissive[f] = e
+    ob = ~(g | f)
+    if ob.any():
+        albedo[ob] = _objects(mat[ob], P[ob], N[ob], seed[ob], anchor[ob], fp[ob])
+    # lighting from the normals: sun + sky ambient, darker at the foot of walls
+    sun = torch.tensor(world.sun, dtype=torch.float32, device=P.device)
+    lam = (N @ sun).clamp_min(0)
+    sky_term = 0.5 + 0.5 * N[:, 2]
+    occl = 1 - 0.25 * torch.exp(-(P[:, 2] - world.terrain.lo) / 1.2) * (N[:, 2].abs() < 0.5).float()
+    if world.weather == "clear":
+        light = 0.38 + 0.22 * sky_term + 0.65 * lam
+        haze_d, haze_c = 350.0, _rgb(0.78, 0.85, 0.93, P)
+    elif world.weather == "night":
+        light = 0.10 + 0.06 * sky_term + 0.05 * lam
+        haze_d, haze_c = 200.0, _rgb(0.03, 0.04, 0.06, P)
+    else:
+        light = 0.55 + 0.35 * sky_term
+        haze_d, haze_c = 140.0 if world.weather == "rain" else 250.0, _rgb(0.70, 0.72, 0.75, P)
+    col = albedo * (light * occl)[:, None]
+    if world.weather == "night":
+        col = col + emissive
+    fog = (1 - torch.exp(-t.float() / haze_d))[:, None]
+    rgb[idx] = col * (1 - fog) + haze_c * fog
+    return rgb
+
+
+# --------------------------------------------------------------------------- cameras
+@dataclass
+class Rendered:
+    rgb: np.ndarray      # (H, W, 3) uint8
+    depth: np.ndarray    # (H, W) float32 z-depth in metres, inf = sky
+    normals: np.ndarray  # (H, W, 3) float32 unit normals, camera frame, facing the camera
+
+
+def camera_rays(K: np.ndarray, cam_from_world: np.ndarray, height: int, width: int, device=None):
+    """World ray origins/unit directions (H*W, 3) float64 and the z-component of each unit
+    camera-frame ray (z-depth = t * dz). Pixel centres at integer (u, v) (SPEC §1)."""
+    Kt = torch.as_tensor(K, dtype=torch.float64, device=device)
+    T = torch.as_tensor(cam_from_world, dtype=torch.float64, device=device)
+    v, u = torch.meshgrid(torch.arange(height, dtype=torch.float64, device=device),
+                          torch.arange(width, dtype=torch.float64, device=device), indexing="ij")
+    y = (v - Kt[1, 2]) / Kt[1, 1]
+    x = (u - Kt[0, 2] - Kt[0, 1] * y) / Kt[0, 0]
+    dc = torch.stack([x, y, torch.ones_like(x)], -1).reshape(-1, 3)
+    dc = dc / dc.norm(dim=-1, keepdim=True)
+    R, t = T[:3, :3], T[:3, 3]
+    d = dc @ R  # = (R^T dc^T)^T
+    o = (-R.T @ t).expand_as(d)
+    return o, d, dc
+
+
+def render_camera(world: W.World, K: np.ndarray, cam_from_world: np.ndarray, height: int, width: int,
+                  device=None, tile: int = 32) -> Rendered:
+    """Render one pinhole camera (true pose) into RGB, z-depth and camera-frame normals.
+
+    Rays are intersected per image tile against only the primitives inside the
+    tile's view cone (a few dozen instead of a few hundred), then shaded at once."""
+    o, d, dc = camera_rays(K, cam_from_world, height, width, device)
+    R = torch.as_tensor(cam_from_world[:3, :3], dtype=torch.float64, device=d.device)
+    centre = o[0].cpu().numpy()
+    focal = float(min(K[0, 0], K[1, 1]))
+    # reorder rays tile by tile
+    v, u = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+    tile_id = (v // tile) * ((width + tile - 1) // tile) + (u // tile)
+    order = np.argsort(tile_id.reshape(-1), kind="stable")
+    counts = np.bincount(tile_id.reshape(-1))
+    order_t = torch.as_tensor(order, device=d.device)
+    o, d, dc = o[order_t], d[order_t], dc[order_t]
+    dn = d.cpu().numpy()
+    hits = []
+    start = 0
+    for n in counts:
+        if n == 0:
+            continue
+        sl = slice(start, start + n)
+        axis = dn[sl].mean(0)
+        axis /= np.linalg.norm(axis)
+        cos_half = float((dn[sl] @ axis).min()) - 1e-6
+        vis = W.cull(world, centre, axis, cos_half)
+        hits.append(W.intersect(world, o[sl], d[sl], vis))
+        start += n
+    hit = W.Hit(*(torch.cat([getattr(h, f) for h in hits]) for f in ("t", "normal", "mat", "seed", "anchor")))
+    rgb = shade(world, hit, o, d, focal)
+    depth = hit.t * dc[:, 2]
+    n_cam = hit.normal @ R.T
+    flip = (n_cam * dc).sum(-1) > 0  # face the camera: N · X < 0
+    n_cam = torch.where(flip[:, None], -n_cam, n_cam)
+    n_cam = torch.where(torch.isfinite(hit.t)[:, None], n_cam, torch.zeros_like(n_cam))
+    inv = torch.empty_like(order_t)
+    inv[order_t] = torch.arange(len(order_t), device=d.device)
+    rgb, depth, n_cam = rgb[inv], depth[inv], n_cam[inv]
+    rgb = (rgb.clamp(0, 1) ** (1 / 1.1) * 255 + 0.5).to(torch.uint8).reshape(height, width, 3)
+    return Rendered(rgb.cpu().numpy(), depth.reshape(height, width).float().cpu().numpy(),
+                    n_cam.reshape(height, width, 3).float().cpu().numpy())

@@ -1,0 +1,576 @@
+"""Geometry of the embedded procedural world: terrain, street grid, buildings, occluders.
+
+One world per scene, generated from a seed. Everything is analytic so that depth
+and normals are exact: the ground is a smooth height field (a sum of a few plane
+waves minus its best-fit plane along the driven route, so that z = 0 is the mean
+ground plane where the car drives, as nuScenes' planar ego poses assume), and the
+objects are axis-aligned boxes (buildings, parked cars), vertical cylinders
+(poles, trunks) and spheres (tree crowns).
+
+World frame: z up, metres, all coordinates positive (like nuScenes' map frames).
+Ray intersection (`intersect`) is batched torch (float64), CPU or CUDA.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+# Material ids (used by render.py to pick a texture).
+MAT_SKY, MAT_GROUND, MAT_FACADE, MAT_ROOF, MAT_CAR, MAT_CAR_GLASS, MAT_POLE, MAT_TRUNK, MAT_CROWN = range(9)
+
+# Street cross-section (metres from the street centre line).
+LANE_WIDTH = 3.5          # one driving lane per direction
+PARKING_WIDTH = 2.2       # parking lane outside each driving lane
+ROAD_HALF = LANE_WIDTH + PARKING_WIDTH
+SIDEWALK = 3.0
+EGO_LANE_OFFSET = LANE_WIDTH / 2  # the ego drives in the middle of the right lane
+
+
+# --------------------------------------------------------------------------- terrain
+@dataclass
+class Terrain:
+    """h(x, y) = sum_k a_k sin(w_k · (x, y) + phi_k) - (c0 + c1 x + c2 y)."""
+
+    amp: np.ndarray     # (K,)
+    wave: np.ndarray    # (K, 2) wave vectors, rad/m
+    phase: np.ndarray   # (K,)
+    plane: np.ndarray   # (3,) c0, c1, c2 (removed so that the route has zero mean height and grade)
+    lo: float = 0.0     # bounds of h over the world extent (for ray marching)
+    hi: float = 0.0
+
+    def height(self, x, y):
+        """Heights at world (x, y); NumPy or torch, any shape."""
+        lib = torch if isinstance(x, torch.Tensor) else np
+        c0, c1, c2 = (float(c) for c in self.plane)
+        h = -(c0 + c1 * x + c2 * y)
+        for a, wx, wy, p in self._waves():
+            h = h + a * lib.sin(wx * x + wy * y + p)
+        return h
+
+    def _waves(self):
+        return [(float(a), float(w[0]), float(w[1]), float(p)) for a, w, p in zip(self.amp, self.wave, self.phase)]
+
+    def gradient(self, x, y):
+        """(dh/dx, dh/dy) at world (x, y)."""
+        lib = torch if isinstance(x, torch.Tensor) else np
+        gx = -float(self.plane[1]) + 0 * x
+        gy = -float(self.plane[2]) + 0 * y
+        for a, wx, wy, p in self._waves():
+            c = a * lib.cos(wx * x + wy * y + p)
+            gx = gx + c * wx
+            gy = gy + c * wy
+        return gx, gy
+
+    def normal(self, x, y):
+        """Unit upward normals (..., 3) of the height field."""
+        lib = torch if isinstance(x, torch.Tensor) else np
+        gx, gy = self.gradient(x, y)
+        n = lib.stack([-gx, -gy, lib.ones_like(gx)], -1)
+        return n / (n * n).sum(-1)[..., None] ** 0.5
+
+
+def make_terrain(rng: np.random.Generator, route_xy: np.ndarray, extent: tuple[float, float],
+                 amplitude: float = 0.12) -> Terrain:
+    """Gentle bumps: wavelengths 9-45 m, peak slopes of about 1-2 degrees, zero mean and
+    zero grade along the route (least-squares plane over `route_xy` removed)."""
+    wavelengths = np.array([45.0, 27.0, 16.0, 9.5])
+    weights = np.array([1.0, 0.8, 0.5, 0.3])
+    amp = amplitude * weights / weights.sum() * 2.0 * rng.uniform(0.8, 1.2, size=4)
+    theta = rng.uniform(0, 2 * np.pi, size=4)
+    wave = (2 * np.pi / wavelengths)[:, None] * np.stack([np.cos(theta), np.sin(theta)], -1)
+    phase = rng.uniform(0, 2 * np.pi, size=4)
+    t = Terrain(amp, wave, phase, np.zeros(3))
+    h = t.height(route_xy[:, 0], route_xy[:, 1])
+    A = np.stack([np.ones(len(h)), route_xy[:, 0], route_xy[:, 1]], -1)
+    t.plane = np.linalg.lstsq(A, h, rcond=None)[0]
+    corners = np.array([[0, 0], [extent[0], 0], [0, extent[1]], [extent[0], extent[1]]], float)
+    plane_max = np.abs(t.plane[0] + corners @ t.plane[1:]).max()
+    t.hi = float(amp.sum() + plane_max + 1e-3)
+    t.lo = -t.hi
+    return t
+
+
+# --------------------------------------------------------------------------- route
+@dataclass
+class Route:
+    """Piecewise path of straight segments and circular arcs, parametrised by arc length."""
+
+    pieces: list[tuple]  # ("line", s0, L, p0 (2,), heading) | ("arc", s0, L, centre (2,), radius, a0, sign)
+    length: float
+    corner_s: list[float]  # arc length at the middle of each turn
+
+    def pose(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Planar positions (N, 2) and headings (N,) (yaw about +z, rad) at arc lengths s."""
+        s = np.clip(np.asarray(s, float), 0.0, self.length)
+        xy = np.zeros(s.shape + (2,))
+        yaw = np.zeros(s.shape)
+        for piece in self.pieces:
+            kind, s0, L = piece[:3]
+            m = (s >= s0) & (s <= s0 + L)
+            u = s[m] - s0
+            if kind == "line":
+                p0, hd = piece[3], piece[4]
+                xy[m] = p0 + u[:, None] * np.array([math.cos(hd), math.sin(hd)])
+                yaw[m] = hd
+            else:
+                c, r, a0, sign = piece[3:]
+                a = a0 + sign * u / r
+                xy[m] = c + r * np.stack([np.cos(a), np.sin(a)], -1)
+                yaw[m] = a + sign * np.pi / 2
+        return xy, np.arctan2(np.sin(yaw), np.cos(yaw))
+
+
+def make_route(corners: np.ndarray, radius: float) -> Route:
+    """Fillet a rectilinear polyline (already offset to the driving lane) with arcs of `radius`."""
+    pieces, s, corner_s = [], 0.0, []
+    start = corners[0].astype(float)
+    for i in range(1, len(corners) - 1):
+        a, b, c = corners[i - 1], corners[i], corners[i + 1]
+        d_in = (b - a) / np.linalg.norm(b - a)
+        d_out = (c - b) / np.linalg.norm(c - b)
+        turn = float(np.sign(d_in[0] * d_out[1] - d_in[1] * d_out[0]))  # +1 left, -1 right
+        t_in = b - radius * d_in
+        L = float(np.linalg.norm(t_in - start))
+        pieces.append(("line", s, L, start, math.atan2(d_in[1], d_in[0])))
+        s += L
+        normal_left = np.array([-d_in[1], d_in[0]])
+        centre = t_in + turn * radius * normal_left
+        a0 = math.atan2(*(t_in - centre)[::-1])
+        arc = radius * math.pi / 2
+        pieces.append(("arc", s, arc, centre, radius, a0, turn))
+        corner_s.append(s + arc / 2)
+        s += arc
+        start = b + radius * d_out
+    d = corners[-1] - start
+    pieces.append(("line", s, float(np.linalg.norm(d)), start, math.atan2(d[1], d[0])))
+    s += float(np.linalg.norm(d))
+    return Route(pieces, s, corner_s)
+
+
+# --------------------------------------------------------------------------- primitives
+@dataclass
+class Primitives:
+    """Axis-aligned boxes, vertical cylinders and spheres, as float64 NumPy arrays.
+
+    `*_mat` is the material id, `*_seed` an integer that varies the texture per object."""
+
+    box_lo: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    box_hi: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    box_mat: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    box_seed: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    cyl: np.ndarray = field(default_factory=lambda: np.zeros((0, 5)))  # cx, cy, r, z0, z1
+    cyl_mat: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    cyl_seed: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    sph: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))  # cx, cy, cz, r
+    sph_mat: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    sph_seed: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+
+
+class _Builder:
+    def __init__(self):
+        self.boxes, self.cyls, self.sphs = [], [], []
+
+    def box(self, lo, hi, mat, seed):
+        self.boxes.append((np.asarray(lo, float), np.asarray(hi, float), mat, seed))
+
+    def cylinder(self, cx, cy, r, z0, z1, mat, seed):
+        self.cyls.append(((cx, cy, r, z0, z1), mat, seed))
+
+    def sphere(self, c, r, mat, seed):
+        self.sphs.append(((*c, r), mat, seed))
+
+    def build(self) -> Primitives:
+        p = Primitives()
+        if self.boxes:
+            p.box_lo = np.stack([b[0] for b in self.boxes])
+            p.box_hi = np.stack([b[1] for b in self.boxes])
+            p.box_mat = np.array([b[2] for b in self.boxes], np.int64)
+            p.box_seed = np.array([b[3] for b in self.boxes], np.int64)
+        if self.cyls:
+            p.cyl = np.array([c[0] for c in self.cyls], float)
+            p.cyl_mat = np.array([c[1] for c in self.cyls], np.int64)
+            p.cyl_seed = np.array([c[2] for c in self.cyls], np.int64)
+        if self.sphs:
+            p.sph = np.array([s[0] for s in self.sphs], float)
+            p.sph_mat = np.array([s[1] for s in self.sphs], np.int64)
+            p.sph_seed = np.array([s[2] for s in self.sphs], np.int64)
+        return p
+
+
+# --------------------------------------------------------------------------- the world
+@dataclass
+class World:
+    seed: int
+    xs: np.ndarray          # x of the streets running along y
+    ys: np.ndarray          # y of the streets running along x
+    extent: tuple[float, float]
+    terrain: Terrain
+    route: Route
+    prims: Primitives
+    weather: str            # "clear", "overcast", "rain", "night"
+    sun: np.ndarray         # unit vector towards the sun (world frame)
+
+    def ground_class(self, x, y):
+        """0 road, 1 sidewalk, 2 lot (torch or NumPy); plus distances to the nearest street centre lines."""
+        lib = torch if isinstance(x, torch.Tensor) else np
+        xs = lib.as_tensor(self.xs, dtype=x.dtype, device=x.device) if lib is torch else self.xs
+        ys = lib.as_tensor(self.ys, dtype=y.dtype, device=y.device) if lib is torch else self.ys
+        dx = lib.abs(x[..., None] - xs).min(-1)
+        dy = lib.abs(y[..., None] - ys).min(-1)
+        if lib is torch:
+            dx, dy = dx.values, dy.values
+        d = lib.minimum(dx, dy)
+        cls = lib.where(d < ROAD_HALF, 0, lib.where(d < ROAD_HALF + SIDEWALK, 1, 2))
+        return cls, dx, dy
+
+
+def _block_buildings(b: _Builder, rng, x0, x1, y0, y1, seed_base):
+    """Rows of buildings along the four street-facing sides of the lot [x0,x1]×[y0,y1]."""
+    sid = seed_base
+    for side in range(4):
+        horizontal = side < 2  # facing a street along x (bottom/top)
+        a0, a1 = (x0, x1) if horizontal else (y0 + 6.0, y1 - 6.0)
+        pos = a0 + rng.uniform(0, 2.0)
+        while pos < a1 - 4.0:
+            w = min(rng.uniform(8.0, 20.0), a1 - pos)
+            depth = rng.uniform(8.0, 15.0)
+            height = rng.choice([rng.uniform(5.0, 10.0), rng.uniform(9.0, 18.0), rng.uniform(15.0, 30.0)],
+                                p=[0.35, 0.45, 0.2])
+            setback = rng.uniform(0.0, 1.5) if rng.random() < 0.5 else 0.0
+            if side == 0:
+                lo, hi = (pos, y0 + setback, -2.0), (pos + w, y0 + setback + depth, height)
+            elif side == 1:
+                lo, hi = (pos, y1 - setback - depth, -2.0), (pos + w, y1 - setback, height)
+            elif side == 2:
+                lo, hi = (x0 + setback, pos, -2.0), (x0 + setback + depth, pos + w, height)
+            else:
+                lo, hi = (x1 - setback - depth, pos, -2.0), (x1 - setback, pos + w, height)
+            b.box(lo, hi, MAT_FACADE, sid)
+            sid += 1
+            pos += w + (rng.uniform(1.5, 4.0) if rng.random() < 0.2 else 0.0)
+    return sid
+
+
+def make_world(seed: int, terrain_amplitude: float = 0.12, weather: str = "clear") -> World:
+    """A small street grid (4×4 blocks) with an S- or L-shaped route through it."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 0x52554249]))  # "RUBI"
+    blocks_x = rng.uniform(48.0, 68.0, size=4)
+    blocks_y = rng.uniform(48.0, 68.0, size=4)
+    xs = 60.0 + np.concatenate([[0.0], np.cumsum(blocks_x)])
+    ys = 60.0 + np.concatenate([[0.0], np.cumsum(blocks_y)])
+    extent = (float(xs[-1] + 60.0), float(ys[-1] + 60.0))
+
+    # Route: east along ys[2], turn at xs[1] (left or right), then east again at ys[2±1] (S) or
+    # keep going north/south (L).
+    turn = 1 if rng.random() < 0.5 else -1
+    s_shape = rng.random() < 0.7
+    j2 = 2 + turn
+    centre_line = [(xs[0] - 20.0, ys[2]), (xs[1], ys[2])]
+    centre_line += [(xs[1], ys[j2]), (xs[4] + 20.0, ys[j2])] if s_shape else [(xs[1], ys[2 + 2 * turn] - 20.0 * -turn)]
+    centre_line = np.array(centre_line, float)
+    # offset every segment to the right-hand lane and re-intersect consecutive segments
+    lanes = []
+    for a, c in zip(centre_line[:-1], centre_line[1:]):
+        d = (c - a) / np.linalg.norm(c - a)
+        right = np.array([d[1], -d[0]])
+        lanes.append((a + EGO_LANE_OFFSET * right, c + EGO_LANE_OFFSET * right, d))
+    corners = [lanes[0][0]]
+    for (a0, _, d0), (a1, _, d1) in zip(lanes[:-1], lanes[1:]):
+        # a0 + s d0 = a1 + u d1 (perpendicular segments)
+        A = np.stack([d0, -d1], 1)
+        s = np.linalg.solve(A, a1 - a0)[0]
+        corners.append(a0 + s * d0)
+    corners.append(lanes[-1][1])
+    route = make_route(np.array(corners), radius=float(rng.uniform(7.0, 10.0)))
+
+    s_samples = np.linspace(0, route.length, 400)
+    route_xy, _ = route.pose(s_samples)
+    terrain = make_terrain(rng, route_xy, extent, amplitude=terrain_amplitude)
+
+    b = _Builder()
+    sid = 1000
+    inset = ROAD_HALF + SIDEWALK
+    for i in range(len(xs) - 1):
+        for j in range(len(ys) - 1):
+            sid = _block_buildings(b, rng, xs[i] + inset, xs[i + 1] - inset, ys[j] + inset, ys[j + 1] - inset, sid)
+    # Occluders along the route's streets: parked cars, street lights, trees.
+    for a, c in zip(centre_line[:-1], centre_line[1:]):
+        d = (c - a) / np.linalg.norm(c - a)
+        n = np.array([-d[1], d[0]])
+        L = float(np.linalg.norm(c - a))
+        along_x = abs(d[0]) > 0.5
+        for side in (-1, 1):
+            # parked cars in the parking lane, away from intersections
+            u = rng.uniform(2.0, 8.0)
+            while u < L:
+                p = a + u * d + side * (LANE_WIDTH + PARKING_WIDTH / 2) * n
+                near = np.abs(p[0] - xs).min() if along_x else np.abs(p[1] - ys).min()
+                if near > inset + 4.0 and rng.random() < 0.6:
+                    length, width = rng.uniform(3.9, 4.8), rng.uniform(1.7, 1.9)
+                    hx, hy = (length / 2, width / 2) if along_x else (width / 2, length / 2)
+                    hc = float(terrain.height(p[0], p[1]))
+                    b.box((p[0] - hx, p[1] - hy, hc - 0.3), (p[0] + hx, p[1] + hy, hc + 0.95), MAT_CAR, sid)
+                    cx, cy = 0.75 * hx if along_x else 0.9 * hx, 0.9 * hy if along_x else 0.75 * hy
+                    off = rng.uniform(-0.3, 0.1) * (hx if along_x else hy)
+                    ox, oy = (off, 0.0) if along_x else (0.0, off)
+                    b.box((p[0] + ox - cx, p[1] + oy - cy, hc + 0.95), (p[0] + ox + cx, p[1] + oy + cy, hc + 1.5),
+                          MAT_CAR_GLASS, sid)
+                    sid += 1
+                u += rng.uniform(5.5, 9.0)
+            # street lights near the curb, trees further in
+            u = rng.uniform(3.0, 12.0)
+            while u < L:
+                p = a + u * d + side * (ROAD_HALF + 0.5) * n
+                near = np.abs(p[0] - xs).min() if along_x else np.abs(p[1] - ys).min()
+                if near > inset + 1.0:
+                    b.cylinder(p[0], p[1], 0.12, -1.0, rng.uniform(6.0, 8.0), MAT_POLE, sid)
+                    sid += 1
+                q = a + (u + rng.uniform(6.0, 10.0)) * d + side * (ROAD_HALF + SIDEWALK - 0.9) * n
+                near = np.abs(q[0] - xs).min() if along_x else np.abs(q[1] - ys).min()
+                if near > inset + 2.0 and rng.random() < 0.7:
+                    trunk = rng.uniform(2.2, 3.5)
+                    r = rng.uniform(1.3, 2.3)
+                    b.cylinder(q[0], q[1], rng.uniform(0.15, 0.25), -1.0, trunk + 0.5 * r, MAT_TRUNK, sid)
+                    b.sphere((q[0], q[1], trunk + 0.8 * r), r, MAT_CROWN, sid)
+                    sid += 1
+                u += rng.uniform(18.0, 30.0)
+    if weather in ("clear", "night"):
+        az, el = rng.uniform(0, 2 * np.pi), np.deg2rad(rng.uniform(30.0, 60.0))
+    else:
+        az, el = 0.0, np.pi / 2
+    sun = np.array([math.cos(az) * math.cos(el), math.sin(az) * math.cos(el), math.sin(el)])
+    return World(seed, xs, ys, extent, terrain, route, b.build(), weather, sun)
+
+
+# --------------------------------------------------------------------------- ego on the terrain
+WHEELBASE = 2.7
+TRACK = 1.6
+
+
+def ego_on_terrain(terrain: Terrain, xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """True world_from_ego (N,4,4) of a car at planar (xy, yaw) resting on the terrain.
+
+    The ego origin (rear axle centre, nuScenes) sits at the mean height of the four
+    wheel contacts; the body's x axis follows the front/rear height difference and
+    its y axis the left/right one, so the true pose differs from the planar
+    nuScenes pose (z = 0, yaw only) by exactly a height offset and a pitch/roll."""
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    yaw = np.asarray(yaw, float).reshape(-1)
+    f = np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    l = np.stack([-np.sin(yaw), np.cos(yaw)], -1)
+    wheels = [(0.0, 1), (0.0, -1), (WHEELBASE, 1), (WHEELBASE, -1)]
+    h = np.stack([terrain.height(*(xy + a * f + s * TRACK / 2 * l).T) for a, s in wheels], -1)  # (N, 4)
+    z = h.mean(-1)
+    dz_front = (h[:, 2] + h[:, 3] - h[:, 0] - h[:, 1]) / 2
+    dz_left = (h[:, 0] + h[:, 2] - h[:, 1] - h[:, 3]) / 2
+    x_axis = np.concatenate([f * WHEELBASE, dz_front[:, None]], -1)
+    x_axis /= np.linalg.norm(x_axis, axis=-1, keepdims=True)
+    y_axis = np.concatenate([l * TRACK, dz_left[:, None]], -1)
+    z_axis = np.cross(x_axis, y_axis)
+    z_axis /= np.linalg.norm(z_axis, axis=-1, keepdims=True)
+    y_axis = np.cross(z_axis, x_axis)
+    T = np.zeros((len(z), 4, 4))
+    T[:, :3, 0], T[:, :3, 1], T[:, :3, 2] = x_axis, y_axis, z_axis
+    T[:, :2, 3] = xy
+    T[:, 2, 3] = z
+    T[:, 3, 3] = 1.0
+    return T
+
+
+def planar_ego(xy: np.ndarray, yaw: np.ndarray) -> np.ndarray:
+    """The nuScenes-style ego pose world_from_ego (N,4,4): z = 0, rotation about +z only."""
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    yaw = np.asarray(yaw, float).reshape(-1)
+    T = np.zeros((len(yaw), 4, 4))
+    c, s = np.cos(yaw), np.sin(yaw)
+    T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s, s, c
+    T[:, 2, 2] = 1.0
+    T[:, :2, 3] = xy
+    T[:, 3, 3] = 1.0
+    return T
+
+
+# --------------------------------------------------------------------------- ray intersection
+@dataclass
+class Hit:
+    t: torch.Tensor        # (R,) ray parameter (rays have unit direction: metres along the ray), inf = sky
+    normal: torch.Tensor   # (R, 3) unit world normal (geometric, not yet oriented to the camera)
+    mat: torch.Tensor      # (R,) material id
+    seed: torch.Tensor     # (R,) object texture seed
+    anchor: torch.Tensor   # (R, 3) object reference corner (facade texture origin)
+
+
+def _t(a, like: torch.Tensor, dtype=None):
+    return torch.as_tensor(a, dtype=dtype or like.dtype, device=like.device)
+
+
+def cull(world: World, origin: np.ndarray, forward: np.ndarray, cos_half_fov: float,
+         max_dist: float = 250.0) -> dict[str, np.ndarray]:
+    """Indices of the primitives that can be seen from a camera (bounding-sphere cone test)."""
+    p = world.prims
+    out = {}
+    for name, centres, radii in (
+        ("box", (p.box_lo + p.box_hi) / 2, np.linalg.norm(p.box_hi - p.box_lo, axis=-1) / 2),
+        ("cyl", np.stack([p.cyl[:, 0], p.cyl[:, 1], (p.cyl[:, 3] + p.cyl[:, 4]) / 2], -1) if len(p.cyl) else np.zeros((0, 3)),
+         np.hypot(p.cyl[:, 2], (p.cyl[:, 4] - p.cyl[:, 3]) / 2) if len(p.cyl) else np.zeros(0)),
+        ("sph", p.sph[:, :3], p.sph[:, 3]),
+    ):
+        v = centres - origin
+        dist = np.linalg.norm(v, axis=-1)
+        sin_half = math.sqrt(max(0.0, 1 - cos_half_fov ** 2))
+        # inside the cone widened by the sphere radius: v·f >= |v| cos(a) - r sin(a)... conservative form
+        along = v @ forward
+        ok = (dist - radii < max_dist) & ((along >= dist * cos_half_fov - radii * (1 + sin_half)) | (dist <= radii))
+        out[name] = np.nonzero(ok)[0]
+    return out
+
+
+def intersect(world: World, o: torch.Tensor, d: torch.Tensor, visible: dict[str, np.ndarray] | None = None,
+              t_max: float = 400.0, march_steps: int = 12, refine_steps: int = 10) -> Hit:
+    """First hit of rays o + t d (R,3) float64 (unit d) with the world.
+
+    Objects first (their nearest hit bounds the terrain search), then the terrain on
+    the downward rays that can still reach it: march to bracket the first crossing of
+    z(t) = h(x(t), y(t)), then Illinois regula falsi (converges to ~1e-9 m)."""
+    R = o.shape[0]
+    dev, f64 = o.device, o.dtype
+    inf = torch.full((R,), math.inf, dtype=f64, device=dev)
+    best_t = inf.clone()
+    normal = torch.zeros((R, 3), dtype=f64, device=dev)
+    normal[:, 2] = 1
+    mat = torch.full((R,), MAT_SKY, dtype=torch.int64, device=dev)
+    seed = torch.zeros((R,), dtype=torch.int64, device=dev)
+    anchor = torch.zeros((R, 3), dtype=f64, device=dev)
+    p = world.prims
+    vis = visible or {"box": np.arange(len(p.box_lo)), "cyl": np.arange(len(p.cyl)), "sph": np.arange(len(p.sph))}
+
+    def take(t_new, n_new, m_new, s_new, a_new, rows=None):
+        nonlocal best_t, normal, mat, seed, anchor
+        if rows is None:
+            rows = slice(None)
+        closer = t_new < best_t[rows]
+        best_t[rows] = torch.where(closer, t_new, best_t[rows])
+        normal[rows] = torch.where(closer[:, None], n_new, normal[rows])
+        mat[rows] = torch.where(closer, m_new, mat[rows])
+        seed[rows] = torch.where(closer, s_new, seed[rows])
+        anchor[rows] = torch.where(closer[:, None], a_new, anchor[rows])
+
+    eps = 1e-6
+    # boxes: slab test in float32 relative to each ray's origin, exact float64 t for the winner
+    idx = vis["box"]
+    if len(idx):
+        lo64 = _t(p.box_lo[idx], o)
+        hi64 = _t(p.box_hi[idx], o)
+        d32 = d.float()
+        inv = 1.0 / torch.where(d32.abs() < 1e-12, torch.full_like(d32, 1e-12), d32)
+        o32 = o.float()
+        ta_ = (lo64.float()[None] - o32[:, None]) * inv[:, None]
+        tb_ = (hi64.float()[None] - o32[:, None]) * inv[:, None]
+        tnear = torch.minimum(ta_, tb_)
+        tfar = torch.maximum(ta_, tb_).amin(-1)
+        tn, axis = tnear.max(-1)
+        ok = (tfar >= tn) & (tn > eps)
+        tn = torch.where(ok, tn, torch.full_like(tn, math.inf))
+        tbest, j = tn.min(-1)
+        hitb = torch.isfinite(tbest)
+        ax = axis.gather(1, j[:, None])[:, 0]
+        d_ax = d.gather(1, ax[:, None])[:, 0]
+        plane = torch.where(d_ax > 0, lo64[j].gather(1, ax[:, None])[:, 0], hi64[j].gather(1, ax[:, None])[:, 0])
+        t64 = (plane - o.gather(1, ax[:, None])[:, 0]) / torch.where(d_ax == 0, _t(1e-300, d_ax), d_ax)
+        t64 = torch.where(hitb, t64, inf)
+        n = torch.zeros_like(d)
+        n.scatter_(1, ax[:, None], -torch.sign(d_ax)[:, None])
+        jj = _t(idx, j, torch.int64)[j]
+        take(t64, n, _t(p.box_mat, j)[jj], _t(p.box_seed, j)[jj], lo64[j])
+
+    # vertical cylinders (side surface only; their tops are above the cameras or under crowns)
+    idx = vis["cyl"]
+    if len(idx):
+        c = _t(p.cyl[idx], o)
+        oc = o[:, None, :2] - c[None, :, :2]
+        a = (d[:, None, :2] ** 2).sum(-1).clamp_min(1e-12)
+        bq = 2 * (oc * d[:, None, :2]).sum(-1)
+        cq = (oc ** 2).sum(-1) - c[None, :, 2] ** 2
+        disc = bq ** 2 - 4 * a * cq
+        tc = (-bq - disc.clamp_min(0).sqrt()) / (2 * a)
+        zc = o[:, None, 2] + tc * d[:, None, 2]
+        ok = (disc >= 0) & (tc > eps) & (zc >= c[None, :, 3]) & (zc <= c[None, :, 4])
+        tc = torch.where(ok, tc, _t(math.inf, tc))
+        tbest, j = tc.min(-1)
+        cj = c[j]
+        qp = o + tbest.nan_to_num(0, 0, 0)[:, None] * d
+        n = torch.stack([(qp[:, 0] - cj[:, 0]) / cj[:, 2], (qp[:, 1] - cj[:, 1]) / cj[:, 2], torch.zeros_like(tbest)], -1)
+        n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        jj = _t(idx, j, torch.int64)[j]
+        anc = torch.stack([cj[:, 0], cj[:, 1], cj[:, 3]], -1)
+        take(tbest, n, _t(p.cyl_mat, j)[jj], _t(p.cyl_seed, j)[jj], anc)
+
+    # spheres
+    idx = vis["sph"]
+    if len(idx):
+        s = _t(p.sph[idx], o)
+        oc = o[:, None] - s[None, :, :3]
+        bq = (oc * d[:, None]).sum(-1)
+        cq = (oc ** 2).sum(-1) - s[None, :, 3] ** 2
+        disc = bq ** 2 - cq
+        ts = -bq - disc.clamp_min(0).sqrt()
+        ok = (disc >= 0) & (ts > eps)
+        ts = torch.where(ok, ts, _t(math.inf, ts))
+        tbest, j = ts.min(-1)
+        sj = s[j]
+        qp = o + tbest.nan_to_num(0, 0, 0)[:, None] * d
+        n = (qp - sj[:, :3]) / sj[:, 3:4]
+        jj = _t(idx, j, torch.int64)[j]
+        take(tbest, n, _t(p.sph_mat, j)[jj], _t(p.sph_seed, j)[jj], sj[:, :3])
+
+    # terrain, on the downward rays that reach the terrain's height band before any object
+    ter = world.terrain
+    dz_all = d[:, 2]
+    down = dz_all < -1e-9
+    t0_all = ((o[:, 2] - ter.hi) / -torch.where(down, dz_all, _t(-1.0, dz_all))).clamp_min(0.0)
+    rows = torch.nonzero(down & (t0_all < torch.minimum(best_t, _t(t_max, best_t))))[:, 0]
+    if len(rows):
+        oo, dd = o[rows], d[rows]
+        t0 = t0_all[rows]
+        t1 = torch.minimum(((oo[:, 2] - ter.lo) / -dd[:, 2]), torch.minimum(best_t[rows], _t(t_max, t0)))
+
+        def g(t):
+            q = oo + t[:, None] * dd
+            return q[:, 2] - ter.height(q[:, 0], q[:, 1])
+
+        ta, ga = t0, g(t0)
+        lo_t, hi_t, g_lo, g_hi = t0.clone(), t1.clone(), ga.clone(), torch.zeros_like(ga)
+        found = torch.zeros(len(rows), dtype=torch.bool, device=dev)
+        for k in range(1, march_steps + 1):
+            tb = t0 + (t1 - t0) * (k / march_steps)
+            gb = g(tb)
+            new = (~found) & (ga > 0) & (gb <= 0)
+            lo_t, hi_t = torch.where(new, ta, lo_t), torch.where(new, tb, hi_t)
+            g_lo, g_hi = torch.where(new, ga, g_lo), torch.where(new, gb, g_hi)
+            found |= new
+            ta, ga = tb, gb
+        side = torch.zeros(len(rows), dtype=torch.int8, device=dev)
+        for _ in range(refine_steps):
+            denom = g_lo - g_hi
+            good = denom.abs() > 0
+            tm = torch.where(good, (lo_t * -g_hi + hi_t * g_lo) / torch.where(good, denom, _t(1.0, denom)),
+                             (lo_t + hi_t) / 2)
+            gm = g(tm)
+            pos = gm > 0
+            lo_t = torch.where(pos, tm, lo_t)
+            hi_t = torch.where(pos, hi_t, tm)
+            g_lo = torch.where(pos, gm, torch.where(side == -1, g_lo / 2, g_lo))
+            g_hi = torch.where(pos, torch.where(side == 1, g_hi / 2, g_hi), gm)
+            side = torch.where(pos, _t(1, side), _t(-1, side))
+        t_ground = torch.where(found, torch.where(g_lo.abs() < g_hi.abs(), lo_t, hi_t), _t(math.inf, t0))
+        q = oo + t_ground.nan_to_num(0, 0, 0)[:, None] * dd
+        m = torch.full((len(rows),), MAT_GROUND, dtype=torch.int64, device=dev)
+        take(t_ground, ter.normal(q[:, 0], q[:, 1]), m, torch.zeros_like(m), torch.zeros_like(q), rows)
+
+    far = best_t > t_max
+    best_t = torch.where(far, inf, best_t)
+    mat = torch.where(far, torch.full_like(mat, MAT_SKY), mat)
+    return Hit(best_t, normal, mat, seed, anchor)

@@ -1,0 +1,289 @@
+"""`RubikPairs`: a torch Dataset over a release's pairs, images decoded lazily.
+
+    from torch.utils.data import DataLoader
+    from rubik_dataset import RubikPairs
+    ds = RubikPairs("releases/rubik-synth", "data/world", boxes=[1, 2, 3], resize=640)
+    for batch in DataLoader(ds, batch_size=8, num_workers=4):
+        batch["image1"], batch["K1"], batch["cam2_from_cam1"], batch["covis1"]
+
+Memory layout (why it is safe with `num_workers > 0`): the small per-pair fields
+(paths, matrices, criteria) live in a few NumPy arrays with no Python objects per
+row, so forked workers share them without copy-on-write churn; the heavy fields
+(label-map PNGs, depth maps) are written once to an Arrow IPC file in the cache and
+memory-mapped, so every worker (forked or spawned) reads the same page cache and
+pickling the dataset only carries the file path. Images and PNGs are decoded per
+item, in the worker.
+
+Each item is a dict:
+    image1, image2      float32 [3, H, W] RGB in [0, 1] (resized if `resize`)
+    K1, K2              float64 [3, 3], adjusted to the returned image size (SPEC §1)
+    cam2_from_cam1      float64 [4, 4], x2 = R x1 + t in metres
+    covis1, covis2      uint8 [H, W] label maps (SPEC §2), nearest-resampled to the image size
+                        (`with_masks`; native label resolution with `maps_at_image_size=False`)
+    depth1, depth2      float32 [H, W] metres, NaN unknown (`with_depth`; same resampling rule)
+    overlap_pct, scale_ratio, viewpoint_deg   float64 scalars (NaN when not computed)
+    overlap_bin, scale_bin, angle_bin, box    int64 scalars (-1 when null)
+    size1, size2        int64 [2] = (W, H) of the returned images
+    scale1, scale2      float64 [2] = (sx, sy) resize factors from the original image
+    pair_id, scene, name1, name2   str (name = image path relative to `image_root`)
+    index               int, the row in this dataset
+With `maps_at_image_size=False` the maps keep their stored resolution and the item
+also carries K1_maps/K2_maps (intrinsics at the label resolution) and, with depth,
+K1_depth/K2_depth.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+
+from ..errors import InputDataError, ReleaseError
+from ..geometry import resize_intrinsics
+from ..schema import DEPTH_CONFIG, MANIFEST_FILE, decode_depth, decode_labels_png
+from .hf import _box_ids, config_files, matrices_from_arrow, read_pairs
+from .verify import cache_dir, ensure_release
+
+_LIGHT = ["pair_id", "scene", "image1", "image2", "width1", "height1", "width2", "height2", "K1", "K2",
+          "cam2_from_cam1", "overlap_pct", "scale_ratio", "viewpoint_deg", "overlap_bin", "scale_bin", "angle_bin",
+          "box", "label_width", "label_height"]
+_FLOATS = ("overlap_pct", "scale_ratio", "viewpoint_deg")
+_INTS = ("overlap_bin", "scale_bin", "angle_bin", "box")
+
+
+def _np_str(col) -> np.ndarray:
+    """Arrow strings -> fixed-width NumPy unicode (one buffer, no per-row objects)."""
+    return np.asarray(col.to_pylist(), dtype=str)
+
+
+def _np_float(col) -> np.ndarray:
+    return col.to_numpy(zero_copy_only=False).astype(np.float64)  # null -> NaN
+
+
+def _np_int(col) -> np.ndarray:
+    return np.asarray(col.fill_null(-1).to_numpy(zero_copy_only=False), dtype=np.int64)
+
+
+def _selection_key(boxes, overlap, scale, angle) -> dict:
+    rng = lambda r: None if r is None else [None if v is None else float(v) for v in r]  # noqa: E731
+    return {"boxes": None if boxes is None else sorted(_box_ids(boxes)), "overlap": rng(overlap),
+            "scale": rng(scale), "angle": rng(angle)}
+
+
+def output_size(width: int, height: int, resize) -> tuple[int, int]:
+    """(W, H) after `resize`: None (unchanged), an int (the longer side, aspect kept) or (W, H)."""
+    if resize is None:
+        return int(width), int(height)
+    if isinstance(resize, (int, np.integer)) and not isinstance(resize, bool):
+        s = int(resize) / max(width, height)
+        return max(1, int(round(width * s))), max(1, int(round(height * s)))
+    if isinstance(resize, (tuple, list)) and len(resize) == 2 and all(int(v) > 0 for v in resize):
+        return int(resize[0]), int(resize[1])
+    raise ValueError(f"resize: expected None, an int (longer side) or a (width, height) pair, got {resize!r}")
+
+
+def read_image(root: Path, name: str, size: tuple[int, int] | None = None,
+               expected: tuple[int, int] | None = None) -> np.ndarray:
+    """Decode `root/name` as RGB uint8 H×W×3, resized to `size` (W, H) when given."""
+    import cv2
+
+    path = root / name
+    if not path.is_file():
+        raise InputDataError(f"image {path} not found: is image_root ({root}) the nuScenes root the release "
+                             "was built from? (release paths are relative to it)")
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputDataError(f"image {path} exists but cannot be decoded (truncated or not an image); "
+                             "re-download it")
+    h, w = img.shape[:2]
+    if expected is not None and (w, h) != tuple(expected):
+        raise InputDataError(f"image {path} is {w}×{h} but the release says {expected[0]}×{expected[1]}: "
+                             "wrong image_root, or the images were resized after the release was built")
+    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if size is not None and (w, h) != tuple(size):
+        interp = cv2.INTER_AREA if size[0] < w else cv2.INTER_LINEAR
+        img = cv2.resize(img, tuple(size), interpolation=interp)
+    return img
+
+
+def resample_map(m: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Nearest-neighbour resampling with pixel centres aligned (SPEC §1 convention)."""
+    import cv2
+
+    if (m.shape[1], m.shape[0]) == tuple(size):
+        return m
+    return cv2.resize(m, tuple(size), interpolation=cv2.INTER_NEAREST_EXACT)
+
+
+class RubikPairs(torch.utils.data.Dataset):
+    """Pairs of a RUBIK release as tensors (see the module docstring for the item layout).
+
+    Args:
+        release_dir: the release folder.
+        image_root: the nuScenes root (or embedded world) the release's image paths are relative to.
+        boxes, overlap, scale, angle, split: selection, as in `load_rubik`.
+        resize: None, an int (longer side) or (W, H); intrinsics follow (SPEC §1).
+        with_masks: return the co-visibility label maps.
+        with_depth: return the release's metric depth maps (the `depth` config).
+        maps_at_image_size: resample maps (nearest) to the returned image size so that one
+            K per image describes every tensor; False keeps their stored resolution.
+        transform: callable(item dict) -> item dict, applied last (if it changes the image
+            size it must update K, e.g. with `rubik_dataset.geometry.resize_intrinsics`).
+        verify: release verification level, as in `load_rubik`.
+        cache: folder for the memory-mapped heavy columns (default `$RUBIK_CACHE_DIR/pairs`).
+    """
+
+    def __init__(self, release_dir, image_root, boxes=None, resize=None, with_masks: bool = True,
+                 with_depth: bool = False, transform: Callable[[dict], dict] | None = None, *, overlap=None,
+                 scale=None, angle=None, split: str | None = None, maps_at_image_size: bool = True, verify=None,
+                 cache: str | os.PathLike | None = None):
+        self.release_dir = Path(release_dir)
+        self.image_root = Path(image_root)
+        if not self.image_root.is_dir():
+            raise InputDataError(f"image_root {self.image_root} is not a folder: pass the nuScenes root "
+                                 "(the folder holding samples/ and sweeps/)")
+        output_size(1, 1, resize)  # validate early
+        self.resize = resize
+        self.with_masks, self.with_depth = bool(with_masks), bool(with_depth)
+        self.maps_at_image_size = bool(maps_at_image_size)
+        self.transform = transform
+        ensure_release(self.release_dir, verify=verify)
+        sel = dict(boxes=boxes, overlap=overlap, scale=scale, angle=angle)
+        t = read_pairs(self.release_dir, split, **sel, columns=_LIGHT, verify="off")
+        self._set_light(t)
+        heavy = (["covis1", "covis2"] if self.with_masks else [])
+        self._heavy_path = None
+        if heavy or self.with_depth:
+            self._heavy_path = self._build_heavy(split, sel, heavy, cache)
+        self._heavy = None
+
+    # ----------------------------------------------------------------- construction
+    def _set_light(self, t: pa.Table) -> None:
+        self.pair_ids = _np_str(t.column("pair_id"))
+        self.scenes = _np_str(t.column("scene"))
+        self.names1, self.names2 = _np_str(t.column("image1")), _np_str(t.column("image2"))
+        self.sizes1 = np.stack([_np_int(t.column("width1")), _np_int(t.column("height1"))], 1) if len(t) else np.zeros((0, 2), np.int64)
+        self.sizes2 = np.stack([_np_int(t.column("width2")), _np_int(t.column("height2"))], 1) if len(t) else np.zeros((0, 2), np.int64)
+        self.label_sizes = np.stack([_np_int(t.column("label_width")), _np_int(t.column("label_height"))], 1) if len(t) else np.zeros((0, 2), np.int64)
+        self.K1 = matrices_from_arrow(t.column("K1")).reshape(-1, 3, 3)
+        self.K2 = matrices_from_arrow(t.column("K2")).reshape(-1, 3, 3)
+        self.cam2_from_cam1 = matrices_from_arrow(t.column("cam2_from_cam1")).reshape(-1, 4, 4)
+        self.criteria = {c: _np_float(t.column(c)) for c in _FLOATS}
+        self.ints = {c: _np_int(t.column(c)) for c in _INTS}
+
+    @property
+    def boxes(self) -> np.ndarray:
+        """Box id per item (int64; what `CurriculumSampler` reads)."""
+        return self.ints["box"]
+
+    def _build_heavy(self, split, sel, heavy, cache) -> Path:
+        """Write the selected heavy columns to an uncompressed Arrow IPC file (once per release
+        content + selection) that every process memory-maps."""
+        manifest_sha = hashlib.sha256((self.release_dir / MANIFEST_FILE).read_bytes()).hexdigest()
+        key = json.dumps([str(self.release_dir.resolve()), manifest_sha, split, _selection_key(**sel), heavy,
+                          self.with_depth])
+        folder = Path(cache) if cache is not None else cache_dir() / "pairs"
+        path = folder / f"{hashlib.sha256(key.encode()).hexdigest()[:24]}.arrow"
+        if path.exists():
+            return path
+        cols = {}
+        if heavy:
+            t = read_pairs(self.release_dir, split, **sel, columns=["pair_id"] + heavy, verify="off")
+            if t.column("pair_id").to_pylist() != self.pair_ids.tolist():
+                raise ReleaseError(f"{self.release_dir}: pair order changed while reading; rerun")
+            for c in heavy:
+                cols[c] = pa.chunked_array([ch.field("bytes") for ch in t.column(c).chunks], type=pa.binary())
+        if self.with_depth:
+            cols.update(self._depth_columns())
+        table = pa.table(cols)
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        with pa.OSFile(str(tmp), "wb") as sink, pa.ipc.new_file(sink, table.schema) as w:
+            w.write_table(table, max_chunksize=4096)
+        os.replace(tmp, path)
+        return path
+
+    def _depth_columns(self) -> dict:
+        files = config_files(self.release_dir, DEPTH_CONFIG)
+        if not files:
+            raise ReleaseError(f"{self.release_dir}: with_depth=True but the release has no depth config "
+                               "(data/depth/*.parquet); build it with depth or pass with_depth=False")
+        d = pa.concat_tables([pq.read_table(f, columns=["image", "depth", "depth_width", "depth_height", "K_depth"])
+                              for f in files])
+        index = {name: i for i, name in enumerate(d.column("image").to_pylist())}
+        out = {}
+        for side, names in (("1", self.names1), ("2", self.names2)):
+            rows = []
+            for n in names.tolist():
+                if n not in index:
+                    raise ReleaseError(f"{self.release_dir}: no depth map for image {n} in data/depth; "
+                                       "rebuild the release or pass with_depth=False")
+                rows.append(index[n])
+            take = pa.array(rows, pa.int64())
+            out[f"depth{side}"] = d.column("depth").take(take)
+            out[f"K{side}_depth"] = pa.array(matrices_from_arrow(d.column("K_depth").take(take)).reshape(len(rows), 9)
+                                             .tolist(), pa.list_(pa.float64(), 9))
+        return out
+
+    def _heavy_table(self) -> pa.Table | None:
+        if self._heavy is None and self._heavy_path is not None:
+            self._heavy = pa.ipc.open_file(pa.memory_map(str(self._heavy_path), "r")).read_all()
+        return self._heavy
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_heavy"] = None  # reopened (memory-mapped) in the worker
+        return state
+
+    # ----------------------------------------------------------------- items
+    def __len__(self) -> int:
+        return len(self.pair_ids)
+
+    def __getitem__(self, i: int) -> dict:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"index {i} out of range for {len(self)} pairs")
+        i = int(i) % len(self)
+        item: dict = {"index": i, "pair_id": str(self.pair_ids[i]), "scene": str(self.scenes[i]),
+                      "name1": str(self.names1[i]), "name2": str(self.names2[i])}
+        heavy = self._heavy_table()
+        for s, K, names, sizes in (("1", self.K1, self.names1, self.sizes1), ("2", self.K2, self.names2, self.sizes2)):
+            w0, h0 = (int(v) for v in sizes[i])
+            size = output_size(w0, h0, self.resize)
+            img = read_image(self.image_root, str(names[i]), size, expected=(w0, h0))
+            item[f"image{s}"] = torch.from_numpy(img).permute(2, 0, 1).float().div_(255.0)
+            item[f"K{s}"] = torch.from_numpy(resize_intrinsics(K[i], (w0, h0), size))
+            item[f"size{s}"] = torch.tensor(size, dtype=torch.int64)
+            item[f"scale{s}"] = torch.tensor([size[0] / w0, size[1] / h0], dtype=torch.float64)
+            if self.with_masks:
+                lab = decode_labels_png(heavy.column(f"covis{s}")[i].as_py())
+                if self.maps_at_image_size:
+                    lab = resample_map(lab, size)
+                else:
+                    item[f"K{s}_maps"] = torch.from_numpy(resize_intrinsics(K[i], (w0, h0), (lab.shape[1], lab.shape[0])))
+                item[f"covis{s}"] = torch.from_numpy(np.ascontiguousarray(lab))
+            if self.with_depth:
+                dep = decode_depth(heavy.column(f"depth{s}")[i].as_py())
+                if self.maps_at_image_size:
+                    dep = resample_map(dep, size)
+                else:
+                    item[f"K{s}_depth"] = torch.tensor(heavy.column(f"K{s}_depth")[i].as_py(),
+                                                       dtype=torch.float64).reshape(3, 3)
+                item[f"depth{s}"] = torch.from_numpy(np.ascontiguousarray(dep))
+        item["cam2_from_cam1"] = torch.from_numpy(self.cam2_from_cam1[i].copy())
+        for c in _FLOATS:
+            item[c] = torch.tensor(self.criteria[c][i], dtype=torch.float64)
+        for c in _INTS:
+            item[c] = torch.tensor(self.ints[c][i], dtype=torch.int64)
+        if self.transform is not None:
+            item = self.transform(item)
+        return item
+
+    def __repr__(self) -> str:
+        return (f"RubikPairs({len(self)} pairs from {self.release_dir}, images {self.image_root}, "
+                f"resize={self.resize}, masks={self.with_masks}, depth={self.with_depth})")

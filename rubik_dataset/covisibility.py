@@ -1,0 +1,475 @@
+"""Co-visibility maps and difficulty criteria of image pairs (SPEC §2–3, paper §3.3–3.4).
+
+    labels1, labels2 = covisibility_maps(D1, D2, K1, K2, cam2_from_cam1)
+    crit = pair_criteria(D1, D2, K1, K2, cam2_from_cam1, N1, N2)
+    crit.overlap_pct, crit.scale_ratio, crit.viewpoint_deg
+
+Inputs are one pair (`D` of shape (H, W)) or a batch of pairs ((B, H, W)); the two
+sides of a pair may differ in size and intrinsics. NumPy in -> NumPy out, torch in
+-> torch out on the input's device. `K` may be (3, 3) (shared by the batch) or
+(B, 3, 3), the pose (4, 4) or (B, 4, 4).
+
+How it is computed (and why it is fast). A direct transcription of SPEC §2 makes a
+few dozen passes over (B, H, W, 3) tensors. Here the per-pixel work of one direction
+is reduced algebraically to a handful of scalars:
+
+- X2 = D1 · (R K1⁻¹) p1 + t: one 3×3 matrix per pair, precomputed in float64.
+- The warped-back depth needs no second back-projection: p12 is the projection
+  of X2, so X2' = (D2s / X2.z) X2 and D̂1 = (D2s / X2.z) (D1 + c) − c with
+  c = (Rᵀ t).z. The relative test is evaluated as |D̂1 − D1| > tau · D1 (no division).
+- Distances and angles need no change of frame: ‖X1‖ = ‖X2 − t‖,
+  ‖X1 − c2‖ = ‖X2‖ and angle(X1, X1 − c2) = angle(X2 − t, X2).
+- Invalid depths are turned into NaN once, so "any bilinear tap is invalid" is
+  simply "the sampled depth is NaN" (NaN survives a zero weight), and the four taps
+  are gathers on the flattened map.
+- The medians are exact without sorting everything: a per-pair histogram finds the
+  bin(s) holding the middle rank(s); only the few values in those bins are sorted.
+
+On CPU the per-pixel kernel and the histogram binning are compiled with
+`torch.compile` (one fused loop each) when a call is large enough to pay for it;
+everything falls back to the same eager code if compilation is unavailable
+(`RUBIK_COVIS_BACKEND=eager` forces it, `=compiled` forces compilation).
+The eager and compiled paths evaluate the same expressions.
+"""
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .geometry import check_intrinsics, check_rigid, is_numpy, normals_from_depth, to_torch
+
+# label values (SPEC §2)
+OUTSIDE, OCCLUDED, COVISIBLE, INVALID = 0, 1, 2, 3
+LABEL_NAMES = {OUTSIDE: "outside FoV", OCCLUDED: "occluded", COVISIBLE: "co-visible", INVALID: "no valid depth"}
+
+
+@dataclass(frozen=True)
+class PairCriteria:
+    """Difficulty criteria of a pair (SPEC §3) and its two co-visibility maps.
+
+    Unbatched input: Python floats. Batched input: (B,) float64 arrays / tensors.
+    `scale_ratio` and `viewpoint_deg` are NaN when the pair has no co-visible pixel."""
+
+    overlap_pct: "float | np.ndarray | torch.Tensor"
+    scale_ratio: "float | np.ndarray | torch.Tensor"
+    viewpoint_deg: "float | np.ndarray | torch.Tensor"
+    labels1: "np.ndarray | torch.Tensor"
+    labels2: "np.ndarray | torch.Tensor"
+
+
+# --------------------------------------------------------------------------- input checks
+class _Inputs:
+    """Validated, batched torch inputs of one call."""
+
+    __slots__ = ("d1", "d2", "K1", "K2", "T", "n1", "n2", "tau", "sin_eps", "batched", "numpy", "dtype", "device")
+
+
+def _check_depth(d, name: str) -> None:
+    if d.dim() not in (2, 3):
+        raise ValueError(f"{name}: expected a depth map (H, W) or a batch (B, H, W), got shape {tuple(d.shape)}")
+    if not d.is_floating_point():
+        raise ValueError(f"{name}: expected floating-point depth in metres (float32/float64), got dtype {d.dtype}")
+    if d.shape[-1] < 2 or d.shape[-2] < 2:
+        raise ValueError(f"{name}: images must be at least 2×2 pixels, got shape {tuple(d.shape)}")
+
+
+def _batch_matrix(M, name: str, B: int, batched: bool, size: int, dtype, device) -> torch.Tensor:
+    m = to_torch(M, dtype=torch.float64, device=device)
+    if m.dim() == 2:
+        return m.expand(B, size, size)
+    if m.dim() == 3 and batched and m.shape[0] in (1, B):
+        return m.expand(B, size, size)
+    raise ValueError(f"{name}: expected shape ({size}, {size})" + (f" or ({B}, {size}, {size})" if batched else "")
+                     + f" to match the depth maps, got {tuple(m.shape)}")
+
+
+def _prepare(depth1, depth2, K1, K2, cam2_from_cam1, normals1, normals2, tau, eps_deg) -> _Inputs:
+    inp = _Inputs()
+    inp.numpy = is_numpy(depth1)
+    for name, arr in (("depth1", depth1), ("depth2", depth2)):
+        if not isinstance(arr, torch.Tensor):
+            a = np.asarray(arr)
+            if not (np.issubdtype(a.dtype, np.floating)):
+                raise ValueError(f"{name}: expected floating-point depth in metres (float32/float64), got dtype {a.dtype}")
+    d1 = to_torch(depth1)
+    d2 = to_torch(depth2, device=d1.device)
+    _check_depth(d1, "depth1")
+    _check_depth(d2, "depth2")
+    if d1.dim() != d2.dim() or (d1.dim() == 3 and d1.shape[0] != d2.shape[0]):
+        raise ValueError(f"depth1 {tuple(d1.shape)} and depth2 {tuple(d2.shape)}: expected both (H, W) or both "
+                         "(B, H, W) with the same batch size B")
+    inp.batched = d1.dim() == 3
+    if not inp.batched:
+        d1, d2 = d1[None], d2[None]
+    B = d1.shape[0]
+    inp.device = d1.device
+    inp.dtype = torch.float64 if torch.float64 in (d1.dtype, d2.dtype) else torch.float32
+    inp.d1, inp.d2 = d1.to(inp.dtype), d2.to(inp.dtype)
+    check_intrinsics(K1, "K1")
+    check_intrinsics(K2, "K2")
+    check_rigid(cam2_from_cam1, "cam2_from_cam1")
+    inp.K1 = _batch_matrix(K1, "K1", B, inp.batched, 3, inp.dtype, inp.device)
+    inp.K2 = _batch_matrix(K2, "K2", B, inp.batched, 3, inp.dtype, inp.device)
+    inp.T = _batch_matrix(cam2_from_cam1, "cam2_from_cam1", B, inp.batched, 4, inp.dtype, inp.device)
+    for name, K in (("K1", inp.K1), ("K2", inp.K2)):
+        bottom = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64, device=inp.device)
+        if (K[:, 2] - bottom).abs().amax() > 1e-9 or K[:, 1, 0].abs().amax() > 1e-9:
+            raise ValueError(f"{name}: expected a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
+    inp.n1 = _prepare_normals(normals1, "normals1", inp.d1, inp, K1)
+    inp.n2 = _prepare_normals(normals2, "normals2", inp.d2, inp, K2)
+    if not (isinstance(tau, (int, float)) and math.isfinite(tau) and tau > 0):
+        raise ValueError(f"tau: expected a positive relative depth tolerance (SPEC: 0.05), got {tau!r}")
+    if not (isinstance(eps_deg, (int, float)) and 0 <= eps_deg < 90):
+        raise ValueError(f"eps_deg: expected an angle in [0, 90) degrees (SPEC: 5), got {eps_deg!r}")
+    inp.tau = float(tau)
+    inp.sin_eps = math.sin(math.radians(eps_deg))
+    return inp
+
+
+def _prepare_normals(normals, name, depth, inp: _Inputs, K_orig):
+    if normals is None:
+        return None  # computed lazily from depth (see _normals)
+    n = to_torch(normals, device=inp.device)
+    if not n.is_floating_point():
+        raise ValueError(f"{name}: expected floating-point unit normals, got dtype {n.dtype}")
+    expected = tuple(depth.shape) + (3,)
+    if not inp.batched:
+        if tuple(n.shape) != expected[1:]:
+            raise ValueError(f"{name}: expected shape {expected[1:]} (H, W, 3) matching the depth map, got {tuple(n.shape)}")
+        n = n[None]
+    elif tuple(n.shape) != expected:
+        raise ValueError(f"{name}: expected shape {expected} (B, H, W, 3) matching the depth maps, got {tuple(n.shape)}")
+    return n.to(inp.dtype)
+
+
+# --------------------------------------------------------------------------- per-pixel kernel
+# Per-pair parameters of one direction src -> dst, packed as columns of a (B, 21) tensor.
+_A, _T, _KD, _C, _RZ = slice(0, 9), slice(9, 12), slice(12, 17), 17, slice(18, 21)
+
+
+def _pinhole_inverse(K):
+    """Closed-form inverse of (B, 3, 3) [[fx, s, cx], [0, fy, cy], [0, 0, 1]]."""
+    fx, s, cx, fy, cy = K[:, 0, 0], K[:, 0, 1], K[:, 0, 2], K[:, 1, 1], K[:, 1, 2]
+    o, z = torch.ones_like(fx), torch.zeros_like(fx)
+    return torch.stack([1 / fx, -s / (fx * fy), (s * cy - cx * fy) / (fx * fy),
+                        z, 1 / fy, -cy / fy, z, z, o], -1).reshape(-1, 3, 3)
+
+
+def _direction_params(K_src, K_dst, R, t) -> torch.Tensor:
+    """float64 (B, 21): A = R K_src⁻¹ (9), t (3), fx, s, cx, fy, cy of K_dst (5),
+    c = (Rᵀ t).z (1), third row of R (3, for the normal test)."""
+    A = R @ _pinhole_inverse(K_src)
+    c = (R[:, :, 2] * t).sum(-1, keepdim=True)
+    kd = torch.stack([K_dst[:, 0, 0], K_dst[:, 0, 1], K_dst[:, 0, 2], K_dst[:, 1, 1], K_dst[:, 1, 2]], -1)
+    return torch.cat([A.reshape(-1, 9), t, kd, c, R[:, 2, :]], -1)
+
+
+def _direction_kernel(d_src, d_dst, n_src, P, W_src: int, W_dst: int, H_dst: int, tau: float, sin_eps: float):
+    """One direction of SPEC §2 for a batch, on flattened maps.
+
+    d_src (B, Ns), d_dst (B, Nd): depth with NaN where invalid; n_src (B, Ns, 3) or None;
+    P (B, 21) from `_direction_params` (in the compute dtype).
+    Returns labels (B, Ns) uint8 and, NaN off the co-visible pixels, the scale ratio
+    r = max(d1/d2, d2/d1) and the angle (degrees) between the two lines of sight."""
+    Ns = d_src.shape[1]
+    idx = torch.arange(Ns, device=d_src.device)
+    u = (idx % W_src).to(d_src.dtype)
+    v = (idx // W_src).to(d_src.dtype)
+    p = P[:, :, None]  # (B, 21, 1): broadcasts over pixels
+    ax = p[:, 0] * u + p[:, 1] * v + p[:, 2]
+    ay = p[:, 3] * u + p[:, 4] * v + p[:, 5]
+    az = p[:, 6] * u + p[:, 7] * v + p[:, 8]
+    tx, ty, tz = p[:, 9], p[:, 10], p[:, 11]
+    x = d_src * ax + tx
+    y = d_src * ay + ty
+    z = d_src * az + tz
+    iz = 1.0 / z
+    u2 = (p[:, 12] * x + p[:, 13] * y) * iz + p[:, 14]
+    v2 = p[:, 15] * y * iz + p[:, 16]
+    inside = (z > 0) & (u2 >= 0) & (u2 <= W_dst - 1) & (v2 >= 0) & (v2 <= H_dst - 1)
+    uc = torch.where(inside, u2, torch.zeros_like(u2))
+    vc = torch.where(inside, v2, torch.zeros_like(v2))
+    # taps (u0, v0), (u0+1, v0), ... ; clamped so that a sample on the last row/column is valid
+    u0 = torch.clamp(torch.floor(uc), max=W_dst - 2)
+    v0 = torch.clamp(torch.floor(vc), max=H_dst - 2)
+    fu = uc - u0
+    fv = vc - v0
+    i00 = (v0 * W_dst + u0).long()
+    g00 = torch.gather(d_dst, 1, i00)
+    g01 = torch.gather(d_dst, 1, i00 + 1)
+    g10 = torch.gather(d_dst, 1, i00 + W_dst)
+    g11 = torch.gather(d_dst, 1, i00 + (W_dst + 1))
+    d2s = (1 - fv) * ((1 - fu) * g00 + fu * g01) + fv * ((1 - fu) * g10 + fu * g11)
+    c = p[:, 17]
+    d_hat = d2s * (d_src + c) * iz - c
+    consistent = (d_hat - d_src).abs() <= tau * d_src  # False for NaN (invalid tap): occluded
+    if n_src is not None:
+        rn = p[:, 18] * n_src[..., 0] + p[:, 19] * n_src[..., 1] + p[:, 20] * n_src[..., 2]
+        consistent = consistent & ~(rn > sin_eps)  # a NaN normal does not fail the test
+    covis = inside & consistent
+    labels = torch.where(
+        torch.isnan(d_src), INVALID, torch.where(inside, torch.where(covis, COVISIBLE, OCCLUDED), OUTSIDE)
+    ).to(torch.uint8)
+    # distances to the two camera centres and the angle between the lines of sight
+    dist2 = torch.sqrt(x * x + y * y + z * z)
+    ex, ey, ez = x - tx, y - ty, z - tz
+    dist1 = torch.sqrt(ex * ex + ey * ey + ez * ez)
+    ratio = torch.maximum(dist1, dist2) / torch.minimum(dist1, dist2)
+    cx_ = y * tz - z * ty
+    cy_ = z * tx - x * tz
+    cz_ = x * ty - y * tx
+    cross = torch.sqrt(cx_ * cx_ + cy_ * cy_ + cz_ * cz_)
+    dot = x * ex + y * ey + z * ez
+    angle = torch.rad2deg(torch.atan2(cross, dot))
+    nan = torch.full_like(ratio, float("nan"))
+    return labels, torch.where(covis, ratio, nan), torch.where(covis, angle, nan)
+
+
+# Histogram keys for the exact medians. The bit pattern of a non-negative float32,
+# read as an int32, is monotone in its value; its top bits are a log-spaced histogram
+# bin with 2**(23 - _SHIFT) bins per octave (0.05 % wide) that needs no min/max pass.
+_SHIFT = 12
+_ONE_BITS = 0x3F800000 >> _SHIFT  # key of 1.0
+_NB_RATIO = 6 << (23 - _SHIFT)  # scale ratios in [1, 64); larger ones share the last bin
+_NB_ANGLE = 8 << (23 - _SHIFT)  # 1 + angle in [1, 256)
+
+
+def _hist_keys(x, nbins: int):
+    """Per-row histogram key of each value x >= 1 (NaN = missing): row * (nbins + 1) + bin,
+    with bin = nbins for a missing value. Non-decreasing in x within a row."""
+    b = torch.clamp((x.view(torch.int32) >> _SHIFT) - _ONE_BITS, 0, nbins - 1)
+    b = torch.where(torch.isnan(x), torch.full_like(b, nbins), b)
+    rows = torch.arange(x.shape[0], device=x.device, dtype=torch.int32)[:, None]
+    return b + rows * (nbins + 1)
+
+
+def _pair_kernel(d1, d2, n1, n2, P12, P21, W1: int, H1: int, W2: int, H2: int, tau: float, sin_eps: float):
+    """Both directions of a batch of pairs on flattened maps (B, N1), (B, N2).
+
+    Returns labels1, labels2 (uint8), the scale ratios and angles of C12 ∪ C21
+    (B, N1 + N2, NaN elsewhere), their histogram keys and the co-visible counts."""
+
+    def nanify(d):  # invalid depth (<= 0, NaN, ±inf) -> NaN
+        return torch.where((d > 0) & (d < float("inf")), d, torch.full_like(d, float("nan")))
+
+    s1, s2 = nanify(d1), nanify(d2)
+    l1, r1, a1 = _direction_kernel(s1, s2, n1, P12, W1, W2, H2, tau, sin_eps)
+    l2, r2, a2 = _direction_kernel(s2, s1, n2, P21, W2, W1, H1, tau, sin_eps)
+    ratio = torch.cat([r1, r2], 1)
+    angle = torch.cat([a1, a2], 1)
+    n_cov = (l1 == COVISIBLE).sum(1) + (l2 == COVISIBLE).sum(1)
+    # keys from the float32-rounded values: rounding is monotone, so keys stay ordered for float64 too
+    k_ratio = _hist_keys(ratio.float(), _NB_RATIO)
+    k_angle = _hist_keys(angle.float() + 1, _NB_ANGLE)
+    return l1, l2, ratio, angle, k_ratio, k_angle, n_cov
+
+
+def _select_keys(keys, lo, hi):
+    return (keys >= lo) & (keys <= hi)
+
+
+# --------------------------------------------------------------------------- backends
+_BACKEND_ENV = "RUBIK_COVIS_BACKEND"  # auto | eager | compiled
+_COMPILE_MIN_PIXELS = 2_000_000  # below this, a call is too small to amortise a compile
+_compiled: dict = {}
+_compile_failed = False
+
+
+def _use_compiled(device: torch.device, n_pixels: int) -> bool:
+    mode = os.environ.get(_BACKEND_ENV, "auto").lower()
+    if mode not in ("auto", "eager", "compiled"):
+        raise ValueError(f"{_BACKEND_ENV}: expected auto, eager or compiled, got {mode!r}")
+    if mode == "eager" or _compile_failed or device.type != "cpu":
+        return False
+    return mode == "compiled" or n_pixels >= _COMPILE_MIN_PIXELS
+
+
+def _run(fn, *args):
+    """Run `fn` compiled (cached per function) and fall back to eager once and for all on failure."""
+    global _compile_failed
+    try:
+        if fn not in _compiled:
+            _compiled[fn] = torch.compile(fn, dynamic=True)
+        return _compiled[fn](*args)
+    except Exception as err:  # no C++ compiler, unsupported platform, ...
+        _compile_failed = True
+        warnings.warn(f"rubik_dataset.covisibility: torch.compile failed ({type(err).__name__}: {err}); "
+                      f"using the eager implementation (set {_BACKEND_ENV}=eager to silence)", RuntimeWarning)
+        return fn(*args)
+
+
+# --------------------------------------------------------------------------- exact median
+def _nanmedian_rows(x: torch.Tensor, keys: torch.Tensor, nbins: int, compiled: bool) -> torch.Tensor:
+    """Exact median of the non-NaN values of each row of x (B, M) (mean of the two
+    middle values for an even count, as numpy.median); NaN for an empty row. (B,) float64.
+
+    `keys` (B, M) are `_hist_keys` of x: a histogram gives, per row, the bin(s) that
+    hold the middle rank(s); only the values in those bins are gathered and sorted."""
+    B, M = x.shape
+    flat = keys.reshape(-1)
+    # index_add_ rather than bincount: bincount scans its input twice more for min and max
+    counts = torch.zeros(B * (nbins + 1), dtype=torch.int64, device=x.device)
+    counts.index_add_(0, flat, torch.ones((), dtype=torch.int64, device=x.device).expand(flat.numel()))
+    cum = counts.reshape(B, nbins + 1)[:, :nbins].cumsum(1)
+    n = cum[:, -1]
+    last = (n - 1).clamp_min(0)
+    k_lo = (last // 2)[:, None]  # 0-based ranks of the two middle values
+    k_hi = torch.minimum(n // 2, last)[:, None]
+    b_lo = torch.searchsorted(cum, k_lo, right=True)  # first bin whose cumulative count exceeds the rank
+    b_hi = torch.searchsorted(cum, k_hi, right=True)
+    before = torch.where(b_lo > 0, cum.gather(1, (b_lo - 1).clamp_min(0)), torch.zeros_like(b_lo))
+    offset = torch.arange(B, device=x.device)[:, None] * (nbins + 1)
+    lo, hi = (b_lo + offset).to(keys.dtype), (b_hi + offset).to(keys.dtype)
+    sel = _run(_select_keys, keys, lo, hi) if compiled else _select_keys(keys, lo, hi)
+    idx = sel.reshape(-1).nonzero()[:, 0]
+    if idx.numel() == 0:
+        return torch.full((B,), float("nan"), dtype=torch.float64, device=x.device)
+    vals = x.reshape(-1)[idx]
+    row = idx // M
+    # sort the candidates by (row, value): a value sort, then a stable sort by row
+    order = torch.argsort(vals, stable=True)
+    vals, row = vals[order], row[order]
+    vals = vals[torch.argsort(row, stable=True)]
+    per_row = torch.bincount(row, minlength=B)
+    start = per_row.cumsum(0) - per_row
+    top = vals.numel() - 1
+    v_lo = vals[(start + k_lo[:, 0] - before[:, 0]).clamp(0, top)].double()
+    v_hi = vals[(start + k_hi[:, 0] - before[:, 0]).clamp(0, top)].double()
+    med = (v_lo + v_hi) / 2
+    return torch.where(n == 0, torch.full_like(med, float("nan")), med)
+
+
+# --------------------------------------------------------------------------- public API
+def _normals(inp: _Inputs, which: int):
+    n = inp.n1 if which == 1 else inp.n2
+    if n is None:
+        d, K = (inp.d1, inp.K1) if which == 1 else (inp.d2, inp.K2)
+        n = normals_from_depth(d, K.to(d.dtype))
+    return n
+
+
+def _maps(inp: _Inputs):
+    """Run the per-pixel kernel of both directions; see `_pair_kernel` for the outputs."""
+    B, H1, W1 = inp.d1.shape
+    _, H2, W2 = inp.d2.shape
+    R, t = inp.T[:, :3, :3], inp.T[:, :3, 3]
+    Rt = R.transpose(1, 2)
+    P12 = _direction_params(inp.K1, inp.K2, R, t).to(inp.dtype)
+    P21 = _direction_params(inp.K2, inp.K1, Rt, -(Rt @ t[..., None])[..., 0]).to(inp.dtype)
+    n1 = _normals(inp, 1).reshape(B, -1, 3)
+    n2 = _normals(inp, 2).reshape(B, -1, 3)
+    compiled = _use_compiled(inp.device, B * (H1 * W1 + H2 * W2))
+    args = (inp.d1.reshape(B, -1), inp.d2.reshape(B, -1), n1, n2, P12, P21, W1, H1, W2, H2, inp.tau, inp.sin_eps)
+    out = _run(_pair_kernel, *args) if compiled else _pair_kernel(*args)
+    return out, compiled
+
+
+def _finish_labels(lab, inp: _Inputs, H: int, W: int):
+    lab = lab.reshape(-1, H, W)
+    if not inp.batched:
+        lab = lab[0]
+    return lab.cpu().numpy() if inp.numpy else lab
+
+
+def covisibility_maps(depth1, depth2, K1, K2, cam2_from_cam1, normals1=None, normals2=None,
+                      tau: float = 0.05, eps_deg: float = 5.0):
+    """Co-visibility label maps of both images (SPEC §2), uint8:
+    0 outside FoV, 1 occluded, 2 co-visible, 3 no valid depth.
+
+    depth1/depth2: (H, W) or (B, H, W) metres along z (<= 0, NaN, inf = invalid);
+    K1/K2: (3, 3) or (B, 3, 3) at the depth resolution; cam2_from_cam1: (4, 4) or
+    (B, 4, 4), x2 = R x1 + t; normals: (…, H, W, 3) unit, camera frame, facing the
+    camera; computed from depth with `normals_from_depth` when not given."""
+    inp = _prepare(depth1, depth2, K1, K2, cam2_from_cam1, normals1, normals2, tau, eps_deg)
+    (l1, l2, *_), _ = _maps(inp)
+    return (_finish_labels(l1, inp, *inp.d1.shape[1:]), _finish_labels(l2, inp, *inp.d2.shape[1:]))
+
+
+def pair_criteria(depth1, depth2, K1, K2, cam2_from_cam1, normals1=None, normals2=None,
+                  tau: float = 0.05, eps_deg: float = 5.0) -> PairCriteria:
+    """Overlap (%), scale ratio and viewpoint angle (°) of each pair (SPEC §3), with
+    the two co-visibility maps. Same inputs as `covisibility_maps`."""
+    inp = _prepare(depth1, depth2, K1, K2, cam2_from_cam1, normals1, normals2, tau, eps_deg)
+    (l1, l2, ratio, angle, k_ratio, k_angle, n_cov), compiled = _maps(inp)
+    B, H1, W1 = inp.d1.shape
+    _, H2, W2 = inp.d2.shape
+    overlap = n_cov.double() * (100.0 / (H1 * W1 + H2 * W2))
+    scale = _nanmedian_rows(ratio, k_ratio, _NB_RATIO, compiled)
+    angle = _nanmedian_rows(angle, k_angle, _NB_ANGLE, compiled)
+    if inp.batched:
+        conv = (lambda x: x.cpu().numpy()) if inp.numpy else (lambda x: x)
+        values = [conv(overlap), conv(scale), conv(angle)]
+    else:
+        values = [float(overlap[0]), float(scale[0]), float(angle[0])]
+    return PairCriteria(*values, _finish_labels(l1, inp, H1, W1), _finish_labels(l2, inp, H2, W2))
+
+
+# --------------------------------------------------------------------------- reference
+def reference_pair_criteria(depth1, depth2, K1, K2, cam2_from_cam1, normals1, normals2,
+                            tau: float = 0.05, eps_deg: float = 5.0):
+    """One pair, NumPy float64, a literal step-by-step transcription of SPEC §2–3.
+
+    Slow (dozens of full-image passes); it is the oracle of the tests and the
+    baseline of benchmarks/bench_covisibility.py. Returns
+    (overlap_pct, scale_ratio, viewpoint_deg, labels1, labels2)."""
+    D = [np.asarray(depth1, np.float64), np.asarray(depth2, np.float64)]
+    Ks = [np.asarray(K1, np.float64), np.asarray(K2, np.float64)]
+    Ns = [np.asarray(normals1, np.float64), np.asarray(normals2, np.float64)]
+    T = np.asarray(cam2_from_cam1, np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    poses = [(R, t), (R.T, -R.T @ t)]
+    labels, ratios, angles = [], [], []
+    for i in (0, 1):
+        j = 1 - i
+        Di, Dj, Ki, Kj, (Rij, tij) = D[i], D[j], Ks[i], Ks[j], poses[i]
+        H, W = Di.shape
+        Hj, Wj = Dj.shape
+        valid_i = np.isfinite(Di) & (Di > 0)
+        valid_j = np.isfinite(Dj) & (Dj > 0)
+        v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+        p = np.stack([u, v, np.ones_like(u)], -1)
+        Xi = np.where(valid_i, Di, 0)[..., None] * (p @ np.linalg.inv(Ki).T)
+        Xj = Xi @ Rij.T + tij
+        with np.errstate(divide="ignore", invalid="ignore"):
+            pj = Xj @ Kj.T
+            uj, vj = pj[..., 0] / pj[..., 2], pj[..., 1] / pj[..., 2]
+        inside = valid_i & (Xj[..., 2] > 0) & (uj >= 0) & (uj <= Wj - 1) & (vj >= 0) & (vj <= Hj - 1)
+        uc, vc = np.where(inside, uj, 0), np.where(inside, vj, 0)
+        u0 = np.minimum(np.floor(uc), Wj - 2).astype(int)
+        v0 = np.minimum(np.floor(vc), Hj - 2).astype(int)
+        fu, fv = uc - u0, vc - v0
+        taps_ok = valid_j[v0, u0] & valid_j[v0, u0 + 1] & valid_j[v0 + 1, u0] & valid_j[v0 + 1, u0 + 1]
+        Dz = np.where(valid_j, Dj, 0)
+        Ds = ((1 - fv) * ((1 - fu) * Dz[v0, u0] + fu * Dz[v0, u0 + 1])
+              + fv * ((1 - fu) * Dz[v0 + 1, u0] + fu * Dz[v0 + 1, u0 + 1]))
+        pjh = np.stack([uc, vc, np.ones_like(uc)], -1)
+        Xj2 = Ds[..., None] * (pjh @ np.linalg.inv(Kj).T)
+        Xi2 = (Xj2 - tij) @ Rij  # Rᵀ (X' − t), row-vector form
+        Dhat = Xi2[..., 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rel = np.abs(Dhat - Di) / Di
+        RN = Ns[i] @ Rij.T
+        back = RN[..., 2] > math.sin(math.radians(eps_deg))
+        occluded = ~taps_ok | (rel > tau) | back
+        lab = np.where(~valid_i, INVALID, np.where(~inside, OUTSIDE, np.where(occluded, OCCLUDED, COVISIBLE)))
+        labels.append(lab.astype(np.uint8))
+        cov = lab == COVISIBLE
+        # criteria in camera-1 coordinates (SPEC §3): X1 and c2
+        c2 = -R.T @ t
+        X1 = Xi[cov] if i == 0 else (Xi[cov] - t) @ R
+        d1 = np.linalg.norm(X1, axis=-1)
+        d2 = np.linalg.norm(X1 - c2, axis=-1)
+        ratios.append(np.maximum(d1 / d2, d2 / d1))
+        cos = np.sum(X1 * (X1 - c2), -1) / (d1 * d2)
+        angles.append(np.degrees(np.arccos(np.clip(cos, -1, 1))))
+    n = sum(int((lab == COVISIBLE).sum()) for lab in labels)
+    overlap = 100.0 * n / (labels[0].size + labels[1].size)
+    r, a = np.concatenate(ratios), np.concatenate(angles)
+    scale = float(np.median(r)) if r.size else float("nan")
+    angle = float(np.median(a)) if a.size else float("nan")
+    return overlap, scale, angle, labels[0], labels[1]

@@ -1,0 +1,176 @@
+"""`rubik eval` on a hand-made release (exact street scene) and on the builder's release."""
+import json
+import math
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from PIL import Image
+
+from rubik_dataset.errors import RubikError
+from rubik_dataset.evaluation import predictions, run
+from rubik_dataset.evaluation.synthetic import covisible_labels, relative_motion, street_problem
+from rubik_dataset.schema import arrow_schema, encode_depth, encode_labels_png, make_pair_id
+
+SIZE, DSIZE = (320, 180), (160, 90)
+MOTIONS = [(5, (0.5, 0.0, 3.0)), (-8, (-0.6, 0.05, 4.0)), (12, (1.0, 0.0, 2.5)), (3, (0.2, 0.0, 6.0))]
+
+
+@pytest.fixture(scope="module")
+def mini_release(tmp_path_factory):
+    """4 pairs of a street scene (2 boxes), exact depth and labels, in the release format."""
+    root = tmp_path_factory.mktemp("mini")
+    images, release = root / "images", root / "release"
+    (release / "data" / "pairs").mkdir(parents=True)
+    (release / "data" / "depth").mkdir(parents=True)
+    images.mkdir()
+    rng = np.random.default_rng(0)
+    pairs, depth = [], []
+    for i, (yaw, t) in enumerate(MOTIONS):
+        T = relative_motion(yaw, t)
+        p = street_problem(5, T=T, size=SIZE, depth_size=DSIZE)
+        l1, l2 = covisible_labels(p.K_depth1, T, DSIZE)
+        names = [f"samples/CAM_FRONT/p{i}_a.png", f"samples/CAM_FRONT/p{i}_b.png"]
+        for n, d in zip(names, (p.depth1, p.depth2)):
+            (images / n).parent.mkdir(parents=True, exist_ok=True)
+            Image.fromarray(rng.integers(0, 255, (SIZE[1], SIZE[0], 3), dtype=np.uint8)).save(images / n)
+            depth.append({"image": n, "depth": encode_depth(d), "depth_width": DSIZE[0], "depth_height": DSIZE[1],
+                          "K_depth": p.K_depth1.tolist(), "provider": "exact"})
+        box = 1 + i // 2
+        pairs.append({
+            "pair_id": make_pair_id(*names), "split": "test", "scene": "s0", "image1": names[0], "image2": names[1],
+            "channel1": "CAM_FRONT", "channel2": "CAM_FRONT", "timestamp1": i, "timestamp2": i + 1,
+            "width1": SIZE[0], "height1": SIZE[1], "width2": SIZE[0], "height2": SIZE[1],
+            "K1": p.K1.tolist(), "K2": p.K2.tolist(), "cam1_from_world": np.eye(4).tolist(),
+            "cam2_from_world": T.tolist(), "cam2_from_cam1": T.tolist(), "overlap_pct": 70.0, "scale_ratio": 1.2,
+            "viewpoint_deg": 10.0, "overlap_bin": 3 if box == 1 else 2, "scale_bin": 0, "angle_bin": 0, "box": box,
+            "covis1": encode_labels_png(l1), "covis2": encode_labels_png(l2),
+            "label_width": DSIZE[0], "label_height": DSIZE[1]})
+    pq.write_table(pa.Table.from_pylist(pairs, schema=arrow_schema("pairs")), release / "data/pairs/test-00000.parquet")
+    pq.write_table(pa.Table.from_pylist(depth, schema=arrow_schema("depth")), release / "data/depth/test-00000.parquet")
+    return release, images, pairs
+
+
+def test_oracle_succeeds_everywhere(mini_release, tmp_path):
+    release, images, pairs = mini_release
+    out = run.main(release, images, "oracle", tmp_path / "oracle.parquet", pose_mode="pixel", scale_method="ransac")
+    df = pq.read_table(out).to_pandas()
+    assert list(df.columns[:13]) == run.SPEC_COLUMNS
+    assert len(df) == 4 and df.success.all() and (df.error == "").all()
+    assert (df.rot_err_deg < 0.1).all() and (df.trans_err_m < 0.1).all()
+    assert (df.match_ms >= 0).all() and (df.pose_ms > 0).all() and (df.time_ms == df.match_ms).all()
+    assert sorted(df.box.unique()) == [1, 2] and (df.n_inliers > 100).all()
+    assert not run.journal_path(out).exists()
+
+
+def test_paper_protocol_and_boxes_filter(mini_release, tmp_path):
+    release, images, _ = mini_release
+    out = run.main(release, images, "oracle", tmp_path / "o.parquet", boxes="2")
+    df = pq.read_table(out).to_pandas()
+    assert len(df) == 2 and (df.box == 2).all() and (df.pose_mode == "paper").all()
+    with pytest.raises(RubikError, match="boxes \\[7\\]"):
+        run.main(release, images, "oracle", tmp_path / "x.parquet", boxes=[7])
+
+
+class Flaky:
+    """Raises on one pair; counts calls (to check that resumed runs skip finished pairs)."""
+
+    name = "flaky"
+
+    def __init__(self, bad_width=None):
+        self.calls = 0
+
+    def match(self, image1, image2):
+        self.calls += 1
+        if self.calls == 2:
+            raise RuntimeError("CUDA out of memory (simulated)")
+        return np.zeros((3, 2)), np.zeros((3, 2))
+
+
+def test_matcher_errors_become_failure_rows_and_runs_resume(mini_release, tmp_path):
+    release, images, pairs = mini_release
+    out = tmp_path / "flaky.parquet"
+    m = Flaky()
+    run.main(release, images, m, out, limit=2)
+    df = pq.read_table(out).to_pandas()
+    assert len(df) == 2 and m.calls == 2
+    assert df.error.iloc[1] == "match: RuntimeError: CUDA out of memory (simulated)"
+    assert math.isinf(df.rot_err_deg.iloc[1]) and not df.success.any()
+    assert df.error.iloc[0].startswith("pose:") and df.n_matches.iloc[0] == 3
+    # rerun on all pairs: the two finished ones are not recomputed
+    run.main(release, images, m, out)
+    assert m.calls == 4 and len(pq.read_table(out)) == 4
+    # an interrupted run leaves a journal that the next run continues
+    out2 = tmp_path / "j.parquet"
+    header = {"method": "flaky", "pose_mode": "paper", "scale_method": "paper", "threshold_px": 0.5, "matcher_conf": {}}
+    done = pq.read_table(out).to_pylist()[:3]
+    run.journal_path(out2).write_text("\n".join([json.dumps({"header": header})] + [json.dumps(r) for r in done])
+                                      + "\n{\"pair_id\": \"cut")
+    m2 = Flaky()
+    run.main(release, images, m2, out2)
+    assert m2.calls == 1 and len(pq.read_table(out2)) == 4
+    # other settings on an unfinished journal: refuse rather than mix
+    run.journal_path(out2).write_text(json.dumps({"header": {**header, "pose_mode": "pixel"}}) + "\n")
+    with pytest.raises(RubikError, match="other settings"):
+        run.main(release, images, Flaky(), out2)
+    run.main(release, images, Flaky(), out2, overwrite=True)
+
+
+def test_workers_give_the_same_rows(mini_release, tmp_path):
+    release, images, _ = mini_release
+    a = pq.read_table(run.main(release, images, "oracle", tmp_path / "a.parquet", workers=1)).to_pandas()
+    b = pq.read_table(run.main(release, images, "oracle", tmp_path / "b.parquet", workers=2)).to_pandas()
+    assert list(a.pair_id) == list(b.pair_id)
+    np.testing.assert_allclose(a.rot_err_deg, b.rot_err_deg)
+
+
+def test_predictions(mini_release, tmp_path):
+    release, _, pairs = mini_release
+    T0, T1 = (np.asarray(p["cam2_from_cam1"]) for p in pairs[:2])
+    bad = T1.copy()
+    bad[:3, 3] += [3.0, 0, 0]  # 3 m off
+    rows = [{"pair_id": pairs[0]["pair_id"], "R": T0[:3, :3].ravel().tolist(), "t": T0[:3, 3].tolist(), "time_ms": 12.0},
+            {"pair_id": pairs[1]["pair_id"], "R": bad[:3, :3].ravel().tolist(), "t": bad[:3, 3].tolist(), "time_ms": 14.0},
+            {"pair_id": pairs[2]["pair_id"], "R": [float("nan")] * 9, "t": [0.0, 0.0, 1.0], "time_ms": 1.0}]
+    pq.write_table(pa.Table.from_pylist(rows), tmp_path / "preds.parquet")
+    out = predictions.main(release, tmp_path / "preds.parquet", tmp_path / "p.parquet", name="DUSt3R")
+    df = pq.read_table(out).to_pandas().set_index("pair_id")
+    assert df.loc[pairs[0]["pair_id"], "success"] and df.loc[pairs[0]["pair_id"], "rot_err_deg"] < 1e-6
+    assert df.loc[pairs[1]["pair_id"], "trans_err_m"] == pytest.approx(3.0)
+    assert df.loc[pairs[2]["pair_id"], "error"] == "non-finite prediction"
+    assert df.loc[pairs[3]["pair_id"], "error"] == "no prediction for this pair"
+    assert (df.method == "DUSt3R").all() and df.success.sum() == 1
+
+
+def test_cli_eval(mini_release, tmp_path, capsys):
+    from rubik_dataset.cli import main
+
+    release, images, _ = mini_release
+    rc = main(["eval", "--release", str(release), "--images", str(images), "--method", "oracle",
+               "--matcher-conf", "n_matches=300", "noise_px=0.5", "--out", str(tmp_path / "c.parquet"),
+               "--pose-mode", "pixel", "--scale-method", "ransac"])
+    assert rc == 0 and "success 100.0 %" in capsys.readouterr().out
+    assert main(["eval", "--release", str(release), "--out", str(tmp_path / "d.parquet")]) == 1
+
+
+# --------------------------------------------------------------------------- on the builder's release
+@pytest.mark.slow
+def test_oracle_on_the_embedded_world_release(release_dir, world_root, tmp_path):
+    out = run.main(release_dir, world_root, "oracle", tmp_path / "oracle.parquet")
+    df = pq.read_table(out).to_pandas()
+    high = df[df.overlap_bin >= 3]  # overlap 60-100 %
+    assert len(high) > 0, "the test release has no high-overlap pair"
+    assert high.success.mean() >= 0.95, high[["pair_id", "rot_err_deg", "trans_err_m", "error"]]
+
+
+@pytest.mark.slow
+def test_sift_end_to_end_on_the_embedded_world_release(release_dir, world_root, tmp_path):
+    from rubik_dataset.evaluation import report
+
+    out = run.main(release_dir, world_root, "sift", tmp_path / "sift.parquet", limit=20)
+    df = pq.read_table(out).to_pandas()
+    assert len(df) == min(20, len(df)) and (df.n_matches >= 0).all()
+    assert not df.error.str.startswith("match:").any()
+    rep = report.main([out], tmp_path / "report", n_boot=50)
+    assert (rep / "table_main.csv").exists()

@@ -1,0 +1,184 @@
+"""The lift stage on the embedded world, against its true 6-DoF poses (truth/cameras.parquet)."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from rubik_dataset.builder import lift, sim3
+from rubik_dataset.builder.nuscenes import NuScenesTree
+from rubik_dataset.geometry import camera_center, rotation_error_deg
+
+
+def _truth(world_root: Path) -> dict[str, np.ndarray]:
+    t = pq.read_table(world_root / "truth" / "cameras.parquet", columns=["filename", "cam_from_world"]).to_pylist()
+    return {r["filename"]: np.asarray(r["cam_from_world"], np.float64) for r in t}
+
+
+def _scenes(lifted_dir: Path) -> list[str]:
+    return sorted(p.parent.name for p in lifted_dir.glob("*/stats.json"))
+
+
+def _errors(poses: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    rot = np.median(rotation_error_deg(poses[:, :3, :3], truth[:, :3, :3]))
+    ctr = np.median(np.linalg.norm(camera_center(poses) - camera_center(truth), axis=-1))
+    return float(rot), float(ctr)
+
+
+def test_lifted_poses_match_truth_and_beat_planar(world_root, lifted_dir):
+    truth = _truth(world_root)
+    tree = NuScenesTree(world_root)
+    scenes = _scenes(lifted_dir)
+    assert scenes, "the lift stage wrote no scene"
+    for scene in scenes:
+        stats, images = lift.load_lifted(lifted_dir, scene)
+        assert stats["status"] == "ok", stats["reason"]
+        assert stats["config_key"] == lift.LiftConfig().config_key
+        assert stats["n_images"] == len(images) > 0
+        assert stats["n_inliers"] == sum(im.inlier for im in images)
+        assert stats["inlier_ratio"] >= 0.9 and stats["reproj_error_px"] < 1.5
+        assert 0 < stats["scale"] < np.inf
+        assert (lifted_dir / scene / "colmap" / "images.bin").is_file()
+        planar = {im.filename: im for im in tree.camera_images(scene)}
+        assert set(planar) == {im.filename for im in images}
+        inl = [im for im in images if im.inlier]
+        for im in inl:
+            assert im.registered and im.cam_from_world is not None and im.planar_residual_m < 1.0
+            assert np.allclose(im.K, planar[im.filename].K)
+        lifted = np.stack([im.cam_from_world for im in inl])
+        gt = np.stack([truth[im.filename] for im in inl])
+        flat = np.stack([planar[im.filename].cam_from_world for im in inl])
+        rot_l, ctr_l = _errors(lifted, gt)
+        rot_p, ctr_p = _errors(flat, gt)
+        print(f"\n{scene}: {len(inl)}/{len(images)} inliers, scale {stats['scale']:.4f}, "
+              f"reproj {stats['reproj_error_px']:.2f} px; median rotation error lifted {rot_l:.3f}° "
+              f"vs planar {rot_p:.3f}°, median centre error lifted {ctr_l:.3f} m vs planar {ctr_p:.3f} m")
+        assert rot_l < 0.2 and ctr_l < 0.1
+        assert rot_l < rot_p / 3 and ctr_l < 0.7 * ctr_p
+
+
+def test_cache_is_reused(world_root, lifted_dir):
+    scene = _scenes(lifted_dir)[0]
+    stats_file = lifted_dir / scene / "stats.json"
+    before = stats_file.stat().st_mtime_ns
+    again = lift.main(world_root, lifted_dir, scenes=[scene], progress=False)
+    assert again[scene] == json.loads(stats_file.read_text())
+    assert stats_file.stat().st_mtime_ns == before
+
+
+def _corrupted_copy(world_root: Path, dst: Path, n_bad: int, offset=(6.0, -4.0, 0.0)) -> set[str]:
+    """A copy of the tree (images linked) with `n_bad` camera ego poses moved by `offset` metres.
+
+    Returns the camera image filenames whose ego pose was moved."""
+    dst.mkdir()
+    for p in world_root.iterdir():
+        if p.name.startswith("v1.0-"):
+            shutil.copytree(p, dst / p.name)
+            version = dst / p.name
+        else:
+            (dst / p.name).symlink_to(p.resolve())
+    sd = json.loads((version / "sample_data.json").read_text())
+    cams = sorted((r for r in sd if "/CAM_" in r["filename"]), key=lambda r: r["timestamp"])
+    picks = [cams[int(k)] for k in np.linspace(len(cams) * 0.2, len(cams) * 0.8, n_bad)]
+    tokens = {r["ego_pose_token"] for r in picks}
+    ego = json.loads((version / "ego_pose.json").read_text())
+    for e in ego:
+        if e["token"] in tokens:
+            e["translation"] = [float(a + b) for a, b in zip(e["translation"], offset)]
+    (version / "ego_pose.json").write_text(json.dumps(ego))
+    return {r["filename"] for r in sd if r["ego_pose_token"] in tokens and "/CAM_" in r["filename"]}
+
+
+def test_corrupted_ego_poses_are_exactly_the_outliers(world_root, lifted_dir, tmp_path):
+    bad = _corrupted_copy(world_root, tmp_path / "corrupt", n_bad=3)
+    out = lift.main(tmp_path / "corrupt", tmp_path / "lift", progress=False)
+    scene, stats = next(iter(out.items()))
+    assert stats["status"] == "ok", stats["reason"]
+    _, images = lift.load_lifted(tmp_path / "lift", scene)
+    outliers = {im.filename for im in images if im.registered and not im.inlier}
+    registered_bad = {im.filename for im in images if im.registered and im.filename in bad}
+    assert registered_bad, "none of the corrupted images was registered"
+    assert outliers == registered_bad
+    assert min(im.planar_residual_m for im in images if im.filename in registered_bad) > 3.0
+
+
+def _model(lifted_dir: Path, scene: str) -> dict[str, np.ndarray]:
+    """filename -> cam_from_model of the kept COLMAP model."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(lifted_dir / scene / "colmap")
+    model = {}
+    for im in rec.images.values():
+        if im.has_pose:
+            T = np.eye(4)
+            T[:3] = im.cam_from_world().matrix()
+            model[im.name] = T
+    return model
+
+
+def test_low_inlier_ratio_is_rejected(world_root, lifted_dir):
+    scene = _scenes(lifted_dir)[0]
+    images = NuScenesTree(world_root).camera_images(scene)
+    a = lift.align_scene(images, _model(lifted_dir, scene), lift.LiftConfig(min_inlier_ratio=1.01))
+    assert not a.ok and "inlier ratio" in a.stats["reason"]
+    assert all(T is None for T in a.cam_from_world) and not a.inlier.any()
+    assert np.isfinite(a.residual_xy_m[a.registered]).all()  # kept as diagnostics
+
+
+def test_straight_single_camera_sequence_is_degenerate(world_root, lifted_dir):
+    """The world's reconstruction restricted to one camera on a straight stretch is rejected."""
+    scene = _scenes(lifted_dir)[0]
+    model = _model(lifted_dir, scene)
+    front = [im for im in NuScenesTree(world_root).camera_images(scene, channels=("CAM_FRONT",))
+             if im.filename in model]
+    # the longest run of consecutive front images whose heading stays within 1°
+    yaw = np.array([np.arctan2(im.cam_from_world[2, 1], im.cam_from_world[2, 0]) for im in front])
+    best, start = (0, 0), 0
+    for k in range(1, len(front) + 1):
+        if k == len(front) or abs(np.angle(np.exp(1j * (yaw[k] - yaw[start])))) > np.deg2rad(1.0):
+            best = max(best, (k - start, start))
+            start = k
+    length, s0 = best
+    assert length >= 8, f"no straight stretch of 8 front images in {scene}"
+    straight = front[s0:s0 + length]
+    a = lift.align_scene(straight, model)
+    assert a.stats["status"] == "rejected"
+    assert "collinear" in a.stats["reason"], a.stats["reason"]
+    # the same images with all six cameras of those instants are not degenerate
+    times = {im.timestamp for im in straight}
+    t0, t1 = min(times), max(times)
+    rig = [im for im in NuScenesTree(world_root).camera_images(scene)
+           if t0 <= im.timestamp <= t1 and im.filename in model]
+    fit = lift.align_scene(rig, model).fit
+    assert fit.diagnostics["lateral_m"] > sim3.Sim3Options().min_lateral_m
+
+
+def test_rejected_scene_is_recorded(world_root, tmp_path):
+    # more inliers than images: every scene is rejected before its SfM (cheap), and recorded
+    conf = lift.LiftConfig.from_dict({"min_inliers": 100_000})
+    out = lift.main(world_root, tmp_path / "lift", conf=conf, progress=False)
+    assert out
+    for scene, stats in out.items():
+        assert stats["status"] == "rejected" and "fewer than 100000" in stats["reason"]
+        saved, images = lift.load_lifted(tmp_path / "lift", scene)
+        assert saved["reason"] == stats["reason"]
+        assert not any(im.inlier for im in images)
+        assert all(im.cam_from_world is None for im in images)
+
+
+def test_config_and_errors(world_root, tmp_path):
+    c = lift.LiftConfig.from_dict({"max_num_features": 256, "sim3": {"inlier_threshold_m": 0.5}, "num_threads": 1})
+    assert c.sfm.max_num_features == 256 and c.sim3.inlier_threshold_m == 0.5
+    assert c.config_key != lift.LiftConfig().config_key
+    # threads do not change results, so they do not change the cache key
+    assert lift.LiftConfig.from_dict({"num_threads": 1}).config_key == lift.LiftConfig().config_key
+    with pytest.raises(ValueError, match="unknown lift option"):
+        lift.LiftConfig.from_dict({"max_features": 3})
+    with pytest.raises(Exception, match="not in the nuScenes tree"):
+        lift.main(world_root, tmp_path / "x", scenes=["scene-does-not-exist"], progress=False)
+    with pytest.raises(Exception, match="no lifting result"):
+        lift.load_lifted(tmp_path / "x", "scene-0000")
