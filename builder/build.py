@@ -144,8 +144,9 @@ def main(root, out, conf: BuildConfig | None = None, work_dir=None, progress: bo
 
     with timer("reader"):
         tree = NuScenesTree(root)
-        scenes = select_scenes(tree, split=conf.split if conf.scenes is None else None,
-                               scenes=conf.scenes, good_weather=conf.good_weather)
+        scenes = list(select_scenes(tree, split=conf.split if conf.scenes is None else None,
+                                    scenes=list(conf.scenes) if isinstance(conf.scenes, tuple) else conf.scenes,
+                                    good_weather=conf.good_weather))
         if not scenes:
             raise RubikError(f"no scene of {root} matches split={conf.split!r} scenes={conf.scenes!r} "
                              f"(good_weather={conf.good_weather}): check --split/--scenes")

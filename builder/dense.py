@@ -34,27 +34,34 @@ DONE_FILE = "done.json"
 class SceneMaps:
     """Depth, normals and intrinsics of one scene's images at the working resolution, on a device."""
 
-    def __init__(self, images: pairs_mod.SceneImages, depth_cache: Path, device: str = "cpu"):
+    def __init__(self, images: pairs_mod.SceneImages, depth_cache: Path, device: str = "cpu", subset=None):
+        """`subset`: indices of the images to load (default: all); pairs must stay within it."""
         from .depth import load_depth
 
         self.images = images
+        subset = np.arange(len(images)) if subset is None else np.unique(np.asarray(subset, np.int64))
+        self.local = np.full(len(images), -1, np.int64)
+        self.local[subset] = np.arange(len(subset))
         depth, normals = [], []
-        for f in images.filenames:
-            rec = load_depth(depth_cache, f)
+        for k in subset:
+            rec = load_depth(depth_cache, images.filenames[k])
             depth.append(np.asarray(rec.depth, np.float32))
             normals.append(np.asarray(rec.normals, np.float32))
         self.device = torch.device(device)
         self.depth = torch.from_numpy(np.stack(depth)).to(self.device)
         self.normals = torch.from_numpy(np.stack(normals)).to(self.device)
-        self.K = torch.from_numpy(np.asarray(images.K_work, np.float64)).to(self.device)
-        self.T = torch.from_numpy(np.asarray(images.cam_from_world, np.float64)).to(self.device)
+        self.K = torch.from_numpy(np.asarray(images.K_work, np.float64)[subset]).to(self.device)
+        self.T = torch.from_numpy(np.asarray(images.cam_from_world, np.float64)[subset]).to(self.device)
 
     def criteria(self, i: np.ndarray, j: np.ndarray, tau: float, eps_deg: float, labels: bool = False):
         """pair_criteria for pairs (i[k], j[k]); returns numpy criteria (and label maps)."""
         from ..covisibility import pair_criteria
 
-        ti = torch.as_tensor(np.asarray(i, np.int64), device=self.device)
-        tj = torch.as_tensor(np.asarray(j, np.int64), device=self.device)
+        li, lj = self.local[np.asarray(i, np.int64)], self.local[np.asarray(j, np.int64)]
+        if (li < 0).any() or (lj < 0).any():
+            raise ValueError("SceneMaps.criteria: a pair uses an image outside the loaded subset")
+        ti = torch.as_tensor(li, device=self.device)
+        tj = torch.as_tensor(lj, device=self.device)
         rel = relative_pose(self.T[ti], self.T[tj])
         c = pair_criteria(self.depth[ti], self.depth[tj], self.K[ti], self.K[tj], rel,
                           normals1=self.normals[ti], normals2=self.normals[tj], tau=tau, eps_deg=eps_deg)

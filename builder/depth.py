@@ -7,7 +7,8 @@ writes one cache folder per provider configuration, `out/<provider key>/`:
     config.json          provider, its output-defining configuration, resolution, format
     maps/<filename>.npz  per image: depth (float16 H×W, metres, NaN = unknown),
                          normals (float16 H×W×3), K (float64 3×3 at the working resolution)
-    index.parquet        filename, scene, channel, working size, K, map path (written at the end)
+    index.parquet        filename, scene, channel, working size, K, map path, normals_source
+                         (written at the end)
 
 Storage: float16 keeps 11 significant bits, i.e. a worst relative error of
 2⁻¹¹ ≈ 0.049 % on depth (100× below the 5 % co-visibility tolerance) and
@@ -48,6 +49,7 @@ class DepthRecord:
     depth: np.ndarray  # float32 H×W metres (z), NaN = unknown
     normals: np.ndarray  # float32 H×W×3 unit, camera frame, facing the camera
     K: np.ndarray  # float64 3×3 at the working resolution (SPEC §1)
+    normals_source: str = ""  # provider whose depth gave the normals
 
     @property
     def size(self) -> tuple[int, int]:
@@ -62,7 +64,7 @@ def map_path(cache_dir: str | Path, filename: str) -> Path:
     return Path(cache_dir) / MAPS_DIR / rel.with_suffix(".npz")
 
 
-def save_record(path: Path, depth: np.ndarray, normals: np.ndarray, K: np.ndarray) -> None:
+def save_record(path: Path, depth: np.ndarray, normals: np.ndarray, K: np.ndarray, normals_source: str = "") -> None:
     """Atomic write of one map file (a crash never leaves a truncated file behind)."""
     depth = np.asarray(depth, dtype=np.float32)
     with np.errstate(over="ignore"):
@@ -70,7 +72,7 @@ def save_record(path: Path, depth: np.ndarray, normals: np.ndarray, K: np.ndarra
     d16[~np.isfinite(d16) | ~(d16 > 0)] = np.nan
     buf = io.BytesIO()
     np.savez_compressed(buf, depth=d16, normals=np.asarray(normals, dtype=np.float16),
-                        K=np.asarray(K, dtype=np.float64))
+                        K=np.asarray(K, dtype=np.float64), normals_source=np.str_(normals_source))
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")
     tmp.write_bytes(buf.getvalue())
@@ -88,11 +90,12 @@ def load_depth(cache_dir: str | Path, filename: str) -> DepthRecord:
             depth = z["depth"].astype(np.float32)
             normals = z["normals"].astype(np.float32)
             K = z["K"].astype(np.float64)
+            source = str(z["normals_source"]) if "normals_source" in z.files else ""
     except (OSError, ValueError, KeyError) as e:
         raise InputDataError(f"depth map {path} of image {filename} is unreadable ({e}): delete it and rerun "
                              "`rubik depth` to recompute it") from e
     normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-12)
-    return DepthRecord(filename, depth, normals, K)
+    return DepthRecord(filename, depth, normals, K, source)
 
 
 def read_config(cache_dir: str | Path) -> dict:
@@ -195,7 +198,8 @@ def main(root, lifted_dir, out_dir, provider: str = "truth", provider_conf: dict
         for batch in _batches(todo, prov.batch_size):
             preds: list[DepthPrediction] = prov.predict([it.request for it in batch], resolution)
             for it, p in zip(batch, preds):
-                save_record(map_path(cache, it.request.filename), p.depth.numpy(), p.normals.numpy(), p.K)
+                save_record(map_path(cache, it.request.filename), p.depth.numpy(), p.normals.numpy(), p.K,
+                            p.normals_source)
             bar.update(len(batch))
     _write_index(cache, items, resolution)
     return cache
@@ -217,7 +221,10 @@ def _write_index(cache: Path, items: list[_Item], resolution) -> None:
         rows["width"].append(int(w))
         rows["height"].append(int(h))
         rows["K"].append(working_intrinsics(r.K, r.size, resolution).tolist())
-        rows["path"].append(str(map_path(cache, r.filename).relative_to(cache)))
+        path = map_path(cache, r.filename)
+        rows["path"].append(str(path.relative_to(cache)))
+        with np.load(path) as z:  # lazy: reads only this small member
+            rows["normals_source"].append(str(z["normals_source"]) if "normals_source" in z.files else "")
     table = pa.table(dict(rows))
     tmp = cache / (INDEX_FILE + ".tmp")
     pq.write_table(table, tmp)

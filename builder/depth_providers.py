@@ -25,7 +25,8 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
-from dataclasses import dataclass, field
+import warnings
+from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
@@ -88,6 +89,7 @@ class DepthPrediction:
     depth: torch.Tensor  # (h, w) float32 metres, NaN = unknown
     normals: torch.Tensor  # (h, w, 3) float32 unit, camera frame, facing the camera
     K: np.ndarray  # 3×3 at the working resolution (SPEC §1)
+    normals_source: str = ""  # provider whose depth gave the normals (composite: B, or A as fallback)
 
 
 # --------------------------------------------------------------------------- pure math
@@ -139,8 +141,7 @@ def complete_normals(normals: torch.Tensor, K) -> torch.Tensor:
 
     Keeps the stored normals unit everywhere; such pixels have no depth, so the
     value is never used by the co-visibility test (label 3)."""
-    h, w = normals.shape[-3:-1]
-    ray = backproject(torch.ones(h, w, dtype=normals.dtype, device=normals.device), K)
+    ray = backproject(torch.ones(normals.shape[:-1], dtype=normals.dtype, device=normals.device), K)
     ray = -ray / ray.norm(dim=-1, keepdim=True)
     missing = normals.norm(dim=-1, keepdim=True) < 0.5
     return torch.where(missing, ray.expand_as(normals), normals)
@@ -335,21 +336,33 @@ class DepthProvider:
         """(B, h, w) float32 metric depth at the working resolution, NaN = unknown."""
         raise NotImplementedError
 
+    def predict_depth_partial(self, requests: list[ImageRequest], resolution, reference: torch.Tensor | None = None
+                              ) -> tuple[torch.Tensor, list[str | None]]:
+        """Like `predict_depth`, but an image the provider cannot handle (a failed
+        alignment) gets an all-NaN map and a reason instead of stopping the batch."""
+        return self.predict_depth(requests, resolution, reference), [None] * len(requests)
+
     def predict(self, requests: list[ImageRequest], resolution) -> list[DepthPrediction]:
         depth = self.predict_depth(requests, resolution)
-        return [self._finish(r, depth[i], depth[i], resolution) for i, r in enumerate(requests)]
+        return finish_predictions(requests, depth, depth, resolution, [self.name] * len(requests))
 
-    @staticmethod
-    def _finish(req: ImageRequest, depth: torch.Tensor, normal_depth: torch.Tensor, resolution,
-                fallback: torch.Tensor | None = None) -> DepthPrediction:
-        K = working_intrinsics(req.K, req.size, resolution)
-        check_depth(depth, req.filename)
-        N = normals_from_depth(normal_depth, K)
-        if fallback is not None:  # pixels the normal depth misses but the metric depth has
-            hole = (N.norm(dim=-1) < 0.5) & torch.isfinite(depth)
+
+def finish_predictions(requests, depth: torch.Tensor, normal_depth: torch.Tensor, resolution, sources: list[str],
+                       fallback: torch.Tensor | None = None) -> list[DepthPrediction]:
+    """Check the metric depth (B, h, w) and compute unit normals from `normal_depth`
+    (batched `normals_from_depth`); pixels it leaves without a normal take the normal
+    of `fallback` (the metric depth) when given, then the reversed viewing ray."""
+    for r, d in zip(requests, depth):
+        check_depth(d, r.filename)
+    K = torch.from_numpy(np.stack([working_intrinsics(r.K, r.size, resolution) for r in requests]))
+    N = normals_from_depth(normal_depth, K)
+    if fallback is not None:
+        hole = (N.norm(dim=-1) < 0.5) & torch.isfinite(depth)
+        if bool(hole.any()):
             N = torch.where(hole[..., None], normals_from_depth(fallback, K), N)
-        N = complete_normals(N, K)
-        return DepthPrediction(req.filename, depth.float().cpu(), N.float().cpu(), K)
+    N = complete_normals(N, K).float()
+    return [DepthPrediction(r.filename, depth[i].float().cpu(), N[i].cpu(), K[i].numpy(), sources[i])
+            for i, r in enumerate(requests)]
 
 
 def check_depth(depth: torch.Tensor, filename: str) -> None:
@@ -576,8 +589,10 @@ class DepthAnythingProvider(DepthProvider):
             return "depth" if self.metric_model else "disparity"
         return s
 
-    def align(self, raw: torch.Tensor, reference: torch.Tensor | None, requests) -> torch.Tensor:
-        """Metric depth (B, h, w) from the raw output and a metric reference (B, h, w)."""
+    def align(self, raw: torch.Tensor, reference: torch.Tensor | None, requests
+              ) -> tuple[torch.Tensor, list[str | None]]:
+        """Metric depth (B, h, w) from the raw output and a metric reference (B, h, w), and
+        per image None or the reason its alignment failed (its map is then all NaN)."""
         space = self._space()
         if reference is None or space == "none":
             if not self.metric_model:
@@ -587,32 +602,45 @@ class DepthAnythingProvider(DepthProvider):
                     "provider of `composite` (--provider paper)")
             if space == "disparity":
                 raise ValueError("align_space='disparity' needs a reference depth")
-            return torch.where(raw > 0, raw, torch.full_like(raw, float("nan")))
+            return torch.where(raw > 0, raw, torch.full_like(raw, float("nan"))), [None] * len(requests)
         c = self.conf
         depth, s, _, n_fit = align_to_reference(raw, reference.to(raw.device), space, loss=c["align_loss"],
                                                 iters=int(c["align_iters"]), fit_max_depth=float(c["align_max_depth"]),
                                                 max_depth=float(c["max_depth"]))
+        failures: list[str | None] = []
         for i, r in enumerate(requests):
-            if int(n_fit[i]) < int(c["align_min_pixels"]) or not bool(torch.isfinite(s[i]) & (s[i] > 0)):
-                raise InputDataError(
-                    f"aligning Depth Anything to the reference failed for image {r.filename}: "
-                    f"{int(n_fit[i])} reference pixels (< {c['align_max_depth']} m), scale {float(s[i]):.3g}; "
-                    "the reference depth is missing or the prediction is degenerate")
-        return depth
+            ok = int(n_fit[i]) >= int(c["align_min_pixels"]) and bool(torch.isfinite(s[i]) & (s[i] > 0))
+            failures.append(None if ok else
+                            f"aligning Depth Anything to the reference failed for image {r.filename}: "
+                            f"{int(n_fit[i])} reference pixels (< {c['align_max_depth']} m), scale {float(s[i]):.3g} "
+                            "(must be > 0); the reference depth is missing or the prediction is degenerate")
+            if not ok:
+                depth[i] = float("nan")
+        return depth, failures
 
-    def predict_depth(self, requests, resolution, reference=None):
+    def predict_depth_partial(self, requests, resolution, reference=None):
         if reference is None and self._reference is not None:
             reference = self._reference.predict_depth(requests, resolution)
-        return self.align(self.raw(requests, resolution), reference, requests).cpu()
+        depth, failures = self.align(self.raw(requests, resolution), reference, requests)
+        return depth.cpu(), failures
+
+    def predict_depth(self, requests, resolution, reference=None):
+        depth, failures = self.predict_depth_partial(requests, resolution, reference)
+        for f in failures:
+            if f is not None:
+                raise InputDataError(f)
+        return depth
 
 
-def build_tiny_depth_anything(out_dir: str | Path, seed: int = 0, image_size: int = 70) -> Path:
+def build_tiny_depth_anything(out_dir: str | Path, seed: int = 0, image_size: int = 70, metric: bool = False,
+                              max_depth: int = 80) -> Path:
     """Save a randomly initialised Depth Anything (~140 k parameters, 0.6 MB) + its image processor,
     laid out exactly like a hub checkpoint. Offline smoke tests load it through the
     same `from_pretrained` path as the real model id. Weights are drawn wider than
     the default init and the head's last layer is shifted so that the random
     network outputs positive disparity that varies with the image (the default
-    init outputs ~1e-8, mostly clipped to 0 by the final ReLU)."""
+    init outputs ~1e-8, mostly clipped to 0 by the final ReLU). `metric=True` gives the
+    metric head (sigmoid · `max_depth` metres) with the same weights for the same seed."""
     from transformers import DepthAnythingConfig, DepthAnythingForDepthEstimation, Dinov2Config, DPTImageProcessor
 
     torch.manual_seed(seed)
@@ -621,7 +649,8 @@ def build_tiny_depth_anything(out_dir: str | Path, seed: int = 0, image_size: in
                             out_features=["stage1", "stage2", "stage3", "stage4"], reshape_hidden_states=False)
     config = DepthAnythingConfig(backbone_config=backbone, reassemble_hidden_size=32, neck_hidden_sizes=[8, 16, 32, 32],
                                  fusion_hidden_size=16, head_hidden_size=8, patch_size=14,
-                                 depth_estimation_type="relative", initializer_range=0.2)
+                                 depth_estimation_type="metric" if metric else "relative",
+                                 max_depth=int(max_depth) if metric else 1, initializer_range=0.2)
     model = DepthAnythingForDepthEstimation(config)
     with torch.no_grad():
         model.head.conv3.weight.mul_(0.01)
@@ -708,14 +737,20 @@ class CompositeProvider(DepthProvider):
 
     B receives A's metric depth as its alignment reference when it accepts one
     (Depth Anything does); the stored depth is A's. Where B has no depth but
-    A has, the normal falls back to A's."""
+    A has, the normal falls back to A's. An image on which B cannot be aligned
+    (degenerate fit) takes all its normals from A, with a warning and
+    `normals_source` = A in the cache index (`on_normals_failure`: "depth");
+    "error" stops instead."""
 
     name = "composite"
-    default_conf = {"depth": "truth", "normals": None}
+    default_conf = {"depth": "truth", "normals": None, "on_normals_failure": "depth"}
     runtime_keys = ()
 
     def __init__(self, conf=None, root=None):
         super().__init__(conf, root)
+        if self.conf["on_normals_failure"] not in ("depth", "error"):
+            raise ValueError(f"composite: on_normals_failure must be 'depth' or 'error', "
+                             f"got {self.conf['on_normals_failure']!r}")
         name, c = _provider_spec(self.conf["depth"])
         self.depth_provider = make_provider(name, c, root)
         self.normals_provider = None
@@ -731,18 +766,30 @@ class CompositeProvider(DepthProvider):
     def key_conf(self):
         def spec(p):
             return None if p is None else {"provider": p.name, "conf": p.key_conf()}
-        return {"depth": spec(self.depth_provider), "normals": spec(self.normals_provider)}
+        return {"depth": spec(self.depth_provider), "normals": spec(self.normals_provider),
+                "on_normals_failure": self.conf["on_normals_failure"]}
 
     def predict_depth(self, requests, resolution, reference=None):
         return self.depth_provider.predict_depth(requests, resolution)
 
     def predict(self, requests, resolution):
-        depth = self.depth_provider.predict_depth(requests, resolution)
-        if self.normals_provider is None:
-            return [self._finish(r, depth[i], depth[i], resolution) for i, r in enumerate(requests)]
-        ref = depth if self.normals_provider.accepts_reference else None
-        nd = self.normals_provider.predict_depth(requests, resolution, reference=ref)
-        return [self._finish(r, depth[i], nd[i], resolution, fallback=depth[i]) for i, r in enumerate(requests)]
+        A, B = self.depth_provider, self.normals_provider
+        depth = A.predict_depth(requests, resolution)
+        if B is None:
+            return finish_predictions(requests, depth, depth, resolution, [A.name] * len(requests))
+        nd, failures = B.predict_depth_partial(requests, resolution, reference=depth if B.accepts_reference else None)
+        if any(failures) and self.conf["on_normals_failure"] == "error":
+            raise InputDataError(next(f for f in failures if f) + " (composite: set \"on_normals_failure\": "
+                                 "\"depth\" to use the depth provider's normals for such images)")
+        sources = []
+        for i, f in enumerate(failures):
+            if f is None:
+                sources.append(B.name)
+            else:  # B cannot be aligned on this image: normals from A's depth, recorded in the cache index
+                warnings.warn(f"{f}; using {A.name} normals for it", stacklevel=2)
+                nd[i] = depth[i]
+                sources.append(A.name)
+        return finish_predictions(requests, depth, nd, resolution, sources, fallback=depth)
 
 
 # --------------------------------------------------------------------------- registry
@@ -777,5 +824,5 @@ __all__ = [
     "EDGE_REL_JUMP", "PRESETS", "PROVIDERS", "ImageRequest", "DepthPrediction", "DepthProvider", "TruthProvider",
     "DepthAnythingProvider", "UniDepthProvider", "CompositeProvider", "make_provider", "provider_key",
     "provider_names", "resize_depth", "robust_affine_fit", "align_to_reference", "smooth_field", "edge_band", "blur_depth_edges",
-    "complete_normals", "working_intrinsics", "truth_noise_conf", "build_tiny_depth_anything", "check_depth",
+    "complete_normals", "finish_predictions", "working_intrinsics", "truth_noise_conf", "build_tiny_depth_anything", "check_depth",
 ]

@@ -321,15 +321,9 @@ def main(root: str | Path, out_dir: str | Path, scenes: Sequence[str] | str | No
         raise ValueError(f"workers must be >= 1, got {workers}")
     root, out_dir = Path(root), Path(out_dir)
     tree = NuScenesTree(root)
-    if scenes is None or scenes == "all":
-        names = list(select_scenes(tree, scenes="all"))
-    else:
-        names = [scenes] if isinstance(scenes, str) else list(scenes)
-        known = {s.name for s in tree.scenes()}
-        unknown = [s for s in names if s not in known]
-        if unknown:
-            raise InputDataError(f"scene(s) {unknown} not in the nuScenes tree at {root} "
-                                 f"(it has {len(known)} scenes, e.g. {sorted(known)[:3]})")
+    # every scene of the tree by default, bad weather included: the lift judges scenes by their
+    # reconstruction, and the build stage chooses which lifted scenes to use
+    names = select_scenes(tree, scenes="all" if scenes is None else scenes, good_weather=False)
     out_dir.mkdir(parents=True, exist_ok=True)
     key = conf.config_key
     results: dict[str, dict] = {}

@@ -35,7 +35,7 @@ from ..geometry import backproject, invert_pose
 
 PIXEL_MARGIN = 0.5     # px, enlarges both the source frustum and the target cone
 DEPTH_MARGIN = 1e-4    # relative, widens [dmin, dmax]
-BLOCK_ROWS = 64        # rows i tested against all j at once (memory: 64 × N × 5 × 8 floats)
+BLOCK_ELEMENTS = 32768  # (row i, image j) tests per block: memory ~ 2 × 40 × 8 B × this ≈ 21 MB, any N
 
 IMAGES_FILE = "images.parquet"
 CANDIDATES_FILE = "candidates.parquet"
@@ -126,13 +126,14 @@ def provably_disjoint(corners: np.ndarray, normals: np.ndarray, offsets: np.ndar
     return outside | ~valid[:, None]  # no valid depth: no co-visible pixel in that direction
 
 
-def candidate_blocks(images: SceneImages, prune: bool = True, block_rows: int = BLOCK_ROWS):
+def candidate_blocks(images: SceneImages, prune: bool = True, block_rows: int | None = None):
     """Yield (i, j) int32 arrays of candidate pairs (i < j), block by block.
 
     With `prune`, a pair is dropped only when both directions are provably empty."""
     n = len(images)
     if n < 2:
         return
+    block_rows = block_rows or max(1, min(256, BLOCK_ELEMENTS // n))
     if prune:
         corners = frustum_corners_world(images.K_work, images.cam_from_world, images.work_size,
                                         images.depth_min, images.depth_max)

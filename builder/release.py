@@ -174,7 +174,8 @@ def label_sampled(samples: dict, scenes: dict, depth_cache: Path, tau: float, ep
     with tqdm(total=n, desc="labels", unit="pair", disable=not progress) as pbar:
         for scene in sorted(set(samples["scene"].tolist())):
             idx = np.nonzero(samples["scene"] == scene)[0]
-            maps = SceneMaps(scenes[scene], depth_cache, device)
+            maps = SceneMaps(scenes[scene], depth_cache, device,
+                             subset=np.concatenate([samples["i"][idx], samples["j"][idx]]))
             for a in range(0, len(idx), batch_size):
                 sel = idx[a:a + batch_size]
                 c = maps.criteria(samples["i"][sel], samples["j"][sel], tau, eps_deg, labels=True)

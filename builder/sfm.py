@@ -46,13 +46,16 @@ class SfmOptions:
     max_num_features: int = 1024  # SIFT features per image
     max_image_size: int = 1600  # longer side for extraction (COLMAP rescales keypoints back)
     first_octave: int = -1  # -1 upsamples once: more features on small images, ~3x slower than 0
-    peak_threshold: float = 0.0066667  # SIFT DoG threshold (COLMAP's default 0.02/3)
+    peak_threshold: float = 0.0015  # SIFT DoG threshold (COLMAP: 0.0067); low for small, smooth images
+    edge_threshold: float = 20.0  # SIFT edge rejection (COLMAP: 10)
     sequential_overlap: int = 10  # next N images of the same channel, by time
     spatial_neighbors: int = 8  # nearest images of any channel (planar centres)
     spatial_max_distance_m: float = 25.0
     max_view_angle_deg: float = 100.0  # spatial pairs must look roughly the same way
     min_num_inliers: int = 15  # two-view geometry
-    init_min_tri_angle_deg: float = 8.0  # forward motion gives small angles; COLMAP's 16° is for photo collections
+    init_min_tri_angle_deg: float = 4.0  # forward motion gives small angles; COLMAP's 16° is for photo collections
+    init_min_num_inliers: int = 50  # COLMAP: 100
+    abs_pose_min_num_inliers: int = 15  # COLMAP: 30; few features on small images
     min_model_size: int = 10
     num_threads: int = 2
     device: str = "auto"  # "auto" (CUDA when pycolmap has it), "cpu", "cuda"
@@ -193,6 +196,7 @@ def reconstruct(image_root: str | Path, images: Sequence[SfmImage], work_dir: st
         ext.sift.max_num_features = opts.max_num_features
         ext.sift.first_octave = opts.first_octave
         ext.sift.peak_threshold = opts.peak_threshold
+        ext.sift.edge_threshold = opts.edge_threshold
         for (channel, w, h, params), idx in _camera_groups(images).items():
             reader = pycolmap.ImageReaderOptions(camera_model="PINHOLE", camera_params=params)
             pycolmap.extract_features(db_path, root, image_names=[names[i] for i in idx],
@@ -224,6 +228,8 @@ def reconstruct(image_root: str | Path, images: Sequence[SfmImage], work_dir: st
         mapping.mapper.abs_pose_refine_focal_length = False
         mapping.mapper.abs_pose_refine_extra_params = False
         mapping.mapper.init_min_tri_angle = opts.init_min_tri_angle_deg
+        mapping.mapper.init_min_num_inliers = opts.init_min_num_inliers
+        mapping.mapper.abs_pose_min_num_inliers = opts.abs_pose_min_num_inliers
         mapping.mapper.num_threads = opts.num_threads
         mapping.mapper.random_seed = opts.seed
         (work / "models").mkdir()

@@ -73,7 +73,7 @@ class Terrain:
 
 
 def make_terrain(rng: np.random.Generator, route_xy: np.ndarray, extent: tuple[float, float],
-                 amplitude: float = 0.12) -> Terrain:
+                 amplitude: float = 0.08) -> Terrain:
     """Gentle bumps: wavelengths 9-45 m, peak slopes of about 1-2 degrees, zero mean and
     zero grade along the route (least-squares plane over `route_xy` removed)."""
     wavelengths = np.array([45.0, 27.0, 16.0, 9.5])
@@ -254,7 +254,7 @@ def _block_buildings(b: _Builder, rng, x0, x1, y0, y1, seed_base):
     return sid
 
 
-def make_world(seed: int, terrain_amplitude: float = 0.12, weather: str = "clear") -> World:
+def make_world(seed: int, terrain_amplitude: float = 0.08, weather: str = "clear") -> World:
     """A small street grid (4×4 blocks) with an S- or L-shaped route through it."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x52554249]))  # "RUBI"
     blocks_x = rng.uniform(48.0, 68.0, size=4)
@@ -429,7 +429,7 @@ def cull(world: World, origin: np.ndarray, forward: np.ndarray, cos_half_fov: fl
 
 
 def intersect(world: World, o: torch.Tensor, d: torch.Tensor, visible: dict[str, np.ndarray] | None = None,
-              t_max: float = 400.0, march_steps: int = 12, refine_steps: int = 10) -> Hit:
+              t_max: float = 400.0, march_steps: int = 10, refine_steps: int = 8, box_group: int = 16) -> Hit:
     """First hit of rays o + t d (R,3) float64 (unit d) with the world.
 
     Objects first (their nearest hit bounds the terrain search), then the terrain on
@@ -459,32 +459,21 @@ def intersect(world: World, o: torch.Tensor, d: torch.Tensor, visible: dict[str,
         anchor[rows] = torch.where(closer[:, None], a_new, anchor[rows])
 
     eps = 1e-6
-    # boxes: slab test in float32 relative to each ray's origin, exact float64 t for the winner
+    # boxes, nearest first in groups: a ray already hit closer than the next group's
+    # nearest box is done (street canyons stop most rays within the first groups)
     idx = vis["box"]
     if len(idx):
-        lo64 = _t(p.box_lo[idx], o)
-        hi64 = _t(p.box_hi[idx], o)
-        d32 = d.float()
-        inv = 1.0 / torch.where(d32.abs() < 1e-12, torch.full_like(d32, 1e-12), d32)
-        o32 = o.float()
-        ta_ = (lo64.float()[None] - o32[:, None]) * inv[:, None]
-        tb_ = (hi64.float()[None] - o32[:, None]) * inv[:, None]
-        tnear = torch.minimum(ta_, tb_)
-        tfar = torch.maximum(ta_, tb_).amin(-1)
-        tn, axis = tnear.max(-1)
-        ok = (tfar >= tn) & (tn > eps)
-        tn = torch.where(ok, tn, torch.full_like(tn, math.inf))
-        tbest, j = tn.min(-1)
-        hitb = torch.isfinite(tbest)
-        ax = axis.gather(1, j[:, None])[:, 0]
-        d_ax = d.gather(1, ax[:, None])[:, 0]
-        plane = torch.where(d_ax > 0, lo64[j].gather(1, ax[:, None])[:, 0], hi64[j].gather(1, ax[:, None])[:, 0])
-        t64 = (plane - o.gather(1, ax[:, None])[:, 0]) / torch.where(d_ax == 0, _t(1e-300, d_ax), d_ax)
-        t64 = torch.where(hitb, t64, inf)
-        n = torch.zeros_like(d)
-        n.scatter_(1, ax[:, None], -torch.sign(d_ax)[:, None])
-        jj = _t(idx, j, torch.int64)[j]
-        take(t64, n, _t(p.box_mat, j)[jj], _t(p.box_seed, j)[jj], lo64[j])
+        o0 = o[0].cpu().numpy()
+        spread = float((o - o[0]).norm(dim=-1).max())
+        gap = np.maximum(np.maximum(p.box_lo[idx] - o0, o0 - p.box_hi[idx]), 0.0)
+        near = np.linalg.norm(gap, axis=-1) - spread
+        order = np.argsort(near, kind="stable")
+        for g0 in range(0, len(order), box_group):
+            grp = order[g0:g0 + box_group]
+            rows = torch.nonzero(best_t > float(near[grp].min()))[:, 0]
+            if len(rows) == 0:
+                break
+            _boxes(p, idx[grp], o[rows], d[rows], rows, take, eps)
 
     # vertical cylinders (side surface only; their tops are above the cameras or under crowns)
     idx = vis["cyl"]
@@ -574,3 +563,28 @@ def intersect(world: World, o: torch.Tensor, d: torch.Tensor, visible: dict[str,
     best_t = torch.where(far, inf, best_t)
     mat = torch.where(far, torch.full_like(mat, MAT_SKY), mat)
     return Hit(best_t, normal, mat, seed, anchor)
+
+
+def _boxes(p: Primitives, idx: np.ndarray, o: torch.Tensor, d: torch.Tensor, rows, take, eps: float) -> None:
+    """Slab test in float32 (relative to the ray origin), exact float64 t for the winning face."""
+    lo64 = _t(p.box_lo[idx], o)
+    hi64 = _t(p.box_hi[idx], o)
+    d32 = d.float()
+    inv = 1.0 / torch.where(d32.abs() < 1e-12, torch.full_like(d32, 1e-12), d32)
+    o32 = o.float()
+    ta_ = (lo64.float()[None] - o32[:, None]) * inv[:, None]
+    tb_ = (hi64.float()[None] - o32[:, None]) * inv[:, None]
+    tn, axis = torch.minimum(ta_, tb_).max(-1)
+    tfar = torch.maximum(ta_, tb_).amin(-1)
+    tn = torch.where((tfar >= tn) & (tn > eps), tn, torch.full_like(tn, math.inf))
+    tbest, j = tn.min(-1)
+    hitb = torch.isfinite(tbest)
+    ax = axis.gather(1, j[:, None])
+    d_ax = d.gather(1, ax)[:, 0]
+    plane = torch.where(d_ax > 0, lo64[j].gather(1, ax)[:, 0], hi64[j].gather(1, ax)[:, 0])
+    t64 = (plane - o.gather(1, ax)[:, 0]) / torch.where(d_ax == 0, _t(1e-300, d_ax), d_ax)
+    t64 = torch.where(hitb, t64, _t(math.inf, t64))
+    n = torch.zeros_like(d)
+    n.scatter_(1, ax, -torch.sign(d_ax)[:, None])
+    jj = _t(idx, j, torch.int64)[j]
+    take(t64, n, _t(p.box_mat, j)[jj], _t(p.box_seed, j)[jj], lo64[j], rows)

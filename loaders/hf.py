@@ -16,6 +16,8 @@ matrices with `pair_matrices(ds)` (float64, straight from the Arrow table) or us
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -27,7 +29,7 @@ import pyarrow.parquet as pq
 
 from ..boxes import BIN_EDGES
 from ..errors import ReleaseError
-from ..schema import PAIRS_CONFIG, arrow_schema, hf_features
+from ..schema import MANIFEST_FILE, PAIRS_CONFIG, arrow_schema, hf_features
 from .verify import ensure_release
 
 Range = "tuple[float | None, float | None] | None"
@@ -194,7 +196,13 @@ def load_rubik(release_dir, boxes=None, overlap=None, scale=None, angle=None, sp
     features = datasets.Features({c: full[c] for c in table.column_names})
     table = table.cast(features.arrow_schema)
     info = datasets.DatasetInfo(features=features, description=f"RUBIK pairs from {Path(release_dir)}")
-    return datasets.Dataset(table, info=info, split=split if split else None)
+    # The default fingerprint pickles the whole table (most of the load time); the release
+    # content (manifest) plus the selection identifies these rows just as well.
+    manifest = (Path(release_dir) / MANIFEST_FILE).read_bytes()
+    key = json.dumps([hashlib.sha256(manifest).hexdigest(), split, repr((boxes, overlap, scale, angle, pair_ids)),
+                      table.column_names], default=str)
+    return datasets.Dataset(table, info=info, split=split if split else None,
+                            fingerprint=hashlib.sha256(key.encode()).hexdigest()[:16])
 
 
 def pair_matrices(ds, column: str = "cam2_from_cam1") -> np.ndarray:

@@ -112,6 +112,11 @@ def read_image(root: Path, name: str, size: tuple[int, int] | None = None,
     return img
 
 
+def _writable(a: np.ndarray) -> np.ndarray:
+    """torch.from_numpy needs a writable, contiguous array (PIL-decoded PNGs are read-only)."""
+    return a if a.flags.writeable and a.flags.c_contiguous else np.array(a, order="C")
+
+
 def resample_map(m: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """Nearest-neighbour resampling with pixel centres aligned (SPEC §1 convention)."""
     import cv2
@@ -266,7 +271,7 @@ class RubikPairs(torch.utils.data.Dataset):
                     lab = resample_map(lab, size)
                 else:
                     item[f"K{s}_maps"] = torch.from_numpy(resize_intrinsics(K[i], (w0, h0), (lab.shape[1], lab.shape[0])))
-                item[f"covis{s}"] = torch.from_numpy(np.ascontiguousarray(lab))
+                item[f"covis{s}"] = torch.from_numpy(_writable(lab))
             if self.with_depth:
                 dep = decode_depth(heavy.column(f"depth{s}")[i].as_py())
                 if self.maps_at_image_size:
@@ -274,7 +279,7 @@ class RubikPairs(torch.utils.data.Dataset):
                 else:
                     item[f"K{s}_depth"] = torch.tensor(heavy.column(f"K{s}_depth")[i].as_py(),
                                                        dtype=torch.float64).reshape(3, 3)
-                item[f"depth{s}"] = torch.from_numpy(np.ascontiguousarray(dep))
+                item[f"depth{s}"] = torch.from_numpy(_writable(dep))
         item["cam2_from_cam1"] = torch.from_numpy(self.cam2_from_cam1[i].copy())
         for c in _FLOATS:
             item[c] = torch.tensor(self.criteria[c][i], dtype=torch.float64)

@@ -2,6 +2,8 @@
 and the truth provider on the embedded world."""
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 import torch
@@ -109,8 +111,11 @@ def test_depth_anything_bad_inputs(tiny_dav2, tmp_path):
     with pytest.raises(InputDataError, match="img0.jpg.*400×225"):
         prov.raw([dp.ImageRequest("img0.jpg", tmp_path / "imgs", (800, 450), K0)], (100, 56))
     raw = prov.raw(reqs, (100, 56))
-    with pytest.raises(InputDataError, match="img0.jpg"):  # an all-invalid reference cannot align
-        prov.align(raw, torch.full_like(raw, float("nan")), reqs)
+    nan_ref = torch.full_like(raw, float("nan"))  # an all-invalid reference cannot align
+    aligned, failures = prov.align(raw, nan_ref, reqs)
+    assert "img0.jpg" in failures[0] and torch.isnan(aligned).all()
+    with pytest.raises(InputDataError, match="img0.jpg"):
+        prov.predict_depth(reqs, (100, 56), reference=nan_ref)
     missing = dp.make_provider("depth-anything-v2", {"model": str(tmp_path / "nope"), "local_files_only": True})
     with pytest.raises(RubikError, match="cannot load the Depth Anything model"):
         missing.load()
@@ -304,23 +309,69 @@ def test_truth_missing_row_names_image(world_root):
         prov.predict_depth([dp.ImageRequest("samples/CAM_FRONT/ghost.jpg", world_root, (400, 225), K0)], None)
 
 
-def test_composite_truth_depth_dav2_normals(world_root, lifted_dir, tiny_dav2, tmp_path, truth_cache):
+def test_composite_truth_depth_dav2_normals(world_root, lifted_dir, tiny_dav2, tmp_path):
+    """Depth from `truth`, normals from the tiny Depth Anything aligned to it. The random
+    network correlates with the truth on some images only: the others must fall back to
+    the truth's normals and say so."""
+    import pyarrow.parquet as pq
+
     conf = {"depth": "truth",
             "normals": {"provider": "depth-anything-v2",
                         "conf": {"model": str(tiny_dav2), "local_files_only": True, "device": "cpu"}}}
     items = depth_stage.lifted_images(world_root, lifted_dir)
     scene = items[0].scene
-    cache = depth_stage.main(world_root, lifted_dir, tmp_path / "d", provider="composite", provider_conf=conf,
-                             resolution=(80, 45), scenes=[scene], progress=False)
+    with warnings.catch_warnings():  # fallback images warn; the index is checked below
+        warnings.simplefilter("ignore", UserWarning)
+        cache = depth_stage.main(world_root, lifted_dir, tmp_path / "d", provider="composite", provider_conf=conf,
+                                 resolution=(80, 45), scenes=[scene], progress=False)
     truth = depth_stage.main(world_root, lifted_dir, tmp_path / "d", provider="truth", resolution=(80, 45),
                              scenes=[scene], progress=False)
-    f0 = items[0].request.filename
-    a, b = depth_stage.load_depth(cache, f0), depth_stage.load_depth(truth, f0)
-    assert np.array_equal(a.depth, b.depth, equal_nan=True)  # depth is provider A's
-    ok = np.isfinite(a.depth)
-    assert np.allclose(np.linalg.norm(a.normals, axis=-1), 1, atol=1e-3)
-    # normals are the random network's, not the truth's: they differ on most valid pixels
-    assert np.mean(angle_between_deg(a.normals[ok], b.normals[ok]) > 1.0) > 0.5
+    index = pq.read_table(cache / depth_stage.INDEX_FILE).to_pylist()
+    sources = {r["filename"]: r["normals_source"] for r in index}
+    # which images the network can be aligned on, computed independently
+    dav2 = dp.make_provider("depth-anything-v2", conf["normals"]["conf"])
+    reqs = [it.request for it in items if it.scene == scene]
+    ref = dp.make_provider("truth", root=world_root).predict_depth(reqs, (80, 45))
+    _, failures = dav2.align(dav2.raw(reqs, (80, 45)), ref, reqs)
+    assert sources == {r.filename: "truth" if f else "depth-anything-v2" for r, f in zip(reqs, failures)}
+    for f, src in sources.items():
+        a, b = depth_stage.load_depth(cache, f), depth_stage.load_depth(truth, f)
+        assert np.array_equal(a.depth, b.depth, equal_nan=True)  # depth is provider A's
+        assert a.normals_source == src
+        ok = np.isfinite(a.depth)
+        assert np.allclose(np.linalg.norm(a.normals, axis=-1), 1, atol=1e-3)
+        differ = np.mean(angle_between_deg(a.normals[ok], b.normals[ok]) > 1.0)
+        if src == "truth":
+            assert differ == 0.0
+        else:  # the random network's geometry, not the truth's
+            assert differ > 0.3
+    if "truth" in sources.values():
+        strict = {**conf, "on_normals_failure": "error"}
+        with pytest.raises(InputDataError, match="on_normals_failure"):
+            depth_stage.main(world_root, lifted_dir, tmp_path / "e", provider="composite", provider_conf=strict,
+                             resolution=(80, 45), scenes=[scene], progress=False)
+
+
+def test_composite_normals_aligned_to_depth_provider(tiny_dav2, tmp_path):
+    """Depth from a metric Depth Anything, normals from the relative one aligned to it (the
+    paper's structure). Same weights, so the relative output is a monotone function of the
+    metric one: the alignment must succeed on every image and the normals follow B's depth."""
+    metric = dp.build_tiny_depth_anything(tmp_path / "metric", metric=True)
+    reqs = write_images(tmp_path / "imgs", n=3, seed=1)
+    A = {"provider": "depth-anything-v2", "conf": {"model": str(metric), "local_files_only": True}}
+    B = {"provider": "depth-anything-v2",
+         "conf": {"model": str(tiny_dav2), "local_files_only": True, "align_space": "depth"}}
+    comp = dp.make_provider("composite", {"depth": A, "normals": B, "on_normals_failure": "error"})
+    preds = comp.predict(reqs, (100, 56))
+    a_depth = comp.depth_provider.predict_depth(reqs, (100, 56))
+    b_depth = comp.normals_provider.predict_depth(reqs, (100, 56), reference=a_depth)
+    K = dp.working_intrinsics(K0, (400, 225), (100, 56))
+    for i, p in enumerate(preds):
+        assert p.normals_source == "depth-anything-v2"
+        assert torch.equal(p.depth, a_depth[i])
+        expect = dp.complete_normals(dp.normals_from_depth(b_depth[i], K), K)
+        assert torch.allclose(p.normals, expect.float(), atol=1e-5)
+        assert float((b_depth[i] / a_depth[i] - 1).abs().nanmedian()) < 0.02  # aligned to A
 
 
 @pytest.mark.cuda

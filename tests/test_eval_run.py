@@ -69,6 +69,9 @@ def test_paper_protocol_and_boxes_filter(mini_release, tmp_path):
     out = run.main(release, images, "oracle", tmp_path / "o.parquet", boxes="2")
     df = pq.read_table(out).to_pandas()
     assert len(df) == 2 and (df.box == 2).all() and (df.pose_mode == "paper").all()
+    # a later run on other boxes adds to the file instead of dropping the earlier rows
+    df = pq.read_table(run.main(release, images, "oracle", tmp_path / "o.parquet", boxes="1")).to_pandas()
+    assert sorted(df.box) == [1, 1, 2, 2]
     with pytest.raises(RubikError, match="boxes \\[7\\]"):
         run.main(release, images, "oracle", tmp_path / "x.parquet", boxes=[7])
 

@@ -178,7 +178,7 @@ def test_config_and_errors(world_root, tmp_path):
     assert lift.LiftConfig.from_dict({"num_threads": 1}).config_key == lift.LiftConfig().config_key
     with pytest.raises(ValueError, match="unknown lift option"):
         lift.LiftConfig.from_dict({"max_features": 3})
-    with pytest.raises(Exception, match="not in the nuScenes tree"):
+    with pytest.raises(Exception, match="not in"):
         lift.main(world_root, tmp_path / "x", scenes=["scene-does-not-exist"], progress=False)
     with pytest.raises(Exception, match="no lifting result"):
         lift.load_lifted(tmp_path / "x", "scene-0000")

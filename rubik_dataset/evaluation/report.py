@@ -123,6 +123,9 @@ def fig_cumulative(box_scores: pd.DataFrame, levels: pd.DataFrame, path: Path, f
         v = box_scores.loc[m, order].to_numpy(dtype=float)
         cum = np.cumsum(np.nan_to_num(v)) / np.maximum(np.cumsum(np.isfinite(v)), 1)
         ax.plot(x, cum, FAMILY_STYLE.get(families.get(m, ""), "-"), marker=".", label=m)
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel("boxes included (easiest first)")
     ax.set_ylabel("cumulative success rate (%)")
     ax.set_xlim(1, max(len(order), 2))

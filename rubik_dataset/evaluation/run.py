@@ -185,7 +185,9 @@ def _run_rows(records, compute, out: Path, header: dict, workers: int, overwrite
             with ThreadPoolExecutor(max_workers=workers) as pool:  # OpenCV / torch release the GIL
                 for row in pool.map(compute, todo):
                     record(row)
-    rows = [done[r.pair_id] for r in records]
+    ids = {r.pair_id for r in records}
+    # rows of an earlier run on other pairs (e.g. other --boxes) are kept, after this run's pairs
+    rows = [done[r.pair_id] for r in records] + [row for pid, row in done.items() if pid not in ids]
     write_results(rows, out)
     jpath.unlink(missing_ok=True)
     return out
@@ -221,21 +223,27 @@ def main(release, images_root, method, out, boxes=None, workers: int = 1, *, mat
     if scale_method not in SCALE_METHODS:
         raise ValueError(f"scale_method: expected one of {SCALE_METHODS}, got {scale_method!r}")
     boxes = parse_boxes(boxes)
-    records = read_pairs(release, boxes=boxes, split=split, with_labels=True)
+    conf = dict(matcher_conf or {})
+    first = get_matcher(method, **conf)  # fails fast on a bad --method / missing weights
+    label = name or (method if isinstance(method, str) else getattr(method, "name", type(method).__name__))
+    # label maps are only read for matchers that use the pair (the oracle): they are the bulk of a pairs file
+    records = read_pairs(release, boxes=boxes, split=split, with_labels=bool(getattr(first, "needs_pair", False)))
     if limit:
         records = records[:int(limit)]
-    conf = dict(matcher_conf or {})
-    label = name or (method if isinstance(method, str) else getattr(method, "name", type(method).__name__))
     depth = DepthStore(release)
-    # one matcher per worker thread: OpenCV / torch objects are not guaranteed thread-safe
+    # one matcher per worker thread (OpenCV / torch objects are not guaranteed thread-safe); the first
+    # thread reuses the matcher built above
     local = threading.local()
-    first = get_matcher(method, **conf)
+    spare, spare_lock = [first], threading.Lock()
 
     def matcher():
         if workers <= 1 or not isinstance(method, str):
             return first
         if not hasattr(local, "m"):
-            local.m = get_matcher(method, **conf)
+            with spare_lock:
+                local.m = spare.pop() if spare else None
+            if local.m is None:
+                local.m = get_matcher(method, **conf)
         return local.m
 
     def compute(rec):
