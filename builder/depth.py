@@ -169,12 +169,14 @@ def parse_resolution(text) -> tuple[int, int] | None:
 
 # --------------------------------------------------------------------------- stage
 def main(root, lifted_dir, out_dir, provider: str = "truth", provider_conf: dict | None = None,
-         resolution=DEFAULT_RESOLUTION, scenes=None, overwrite: bool = False, progress: bool = True) -> Path:
+         resolution=DEFAULT_RESOLUTION, scenes=None, overwrite: bool = False, progress: bool = True,
+         images: list[str] | None = None) -> Path:
     """Compute (or complete) the depth cache of `provider` and return its folder `out_dir/<provider key>/`.
 
     `resolution` = (W, H) of the maps (None: each image's own size); K is
     rescaled per SPEC §1. Images: inlier images of non-rejected lifted scenes.
-    Maps already present are kept (resume) unless `overwrite`.
+    Maps already present are kept (resume) unless `overwrite`. `images` restricts
+    the run to those filenames (debugging, partial rebuilds).
     """
     from tqdm.auto import tqdm
 
@@ -189,6 +191,13 @@ def main(root, lifted_dir, out_dir, provider: str = "truth", provider_conf: dict
     (cache / CONFIG_FILE).write_text(json.dumps(config, indent=2, sort_keys=True, default=str))
 
     items = lifted_images(root, lifted_dir, scenes)
+    if images is not None:
+        wanted = set(images)
+        unknown = wanted - {it.request.filename for it in items}
+        if unknown:
+            raise RubikError(f"{len(unknown)} requested image(s) are not inlier images of the lifted scenes, e.g. "
+                             f"{sorted(unknown)[0]}")
+        items = [it for it in items if it.request.filename in wanted]
     if not items:
         raise RubikError(f"no inlier image in the non-rejected scenes of {lifted_dir}: nothing to compute "
                          "(check `rubik lift`'s stats.json files)")

@@ -82,6 +82,11 @@ def _edge_fade(scale: float, footprint: Tensor) -> Tensor:
     return ((scale / footprint.clamp_min(1e-6) - 1.0) / 2.0).clamp(0, 1)
 
 
+def _blobs(n: Tensor, threshold: float, width: float = 0.08) -> Tensor:
+    """Soft-thresholded noise: blobs with crisp edges (what a blob detector such as SIFT locks on)."""
+    return ((n - threshold) / width).clamp(0, 1)
+
+
 def _rgb(r, g, b, like: Tensor) -> Tensor:
     return torch.tensor([r, g, b], dtype=torch.float32, device=like.device)
 
@@ -95,8 +100,11 @@ def _ground(world: W.World, P: Tensor, fp: Tensor) -> Tensor:
     n1 = fbm(x, y, 11, 0.08, 4, fp)
     n2 = fbm(x, y, 12, 1.5, 5, fp)
     # asphalt: dark grey, repaired patches, fine grain
-    patches = (fbm(x, y, 13, 0.12, 3, fp) > 0.25).float() * _edge_fade(0.5, fp)
-    asphalt = (0.30 + 0.05 * n1 + 0.07 * n2 - 0.05 * patches)[:, None] * _rgb(1.0, 1.0, 1.02, P)
+    patches = _blobs(fbm(x, y, 13, 0.25, 4, fp), 0.2) * _edge_fade(0.8, fp)
+    spots = _blobs(fbm(x, y, 15, 1.2, 3, fp), 0.35) * _edge_fade(0.25, fp)
+    stains = _blobs(fbm(x, y, 16, 0.6, 3, fp), 0.3, 0.15) * _edge_fade(0.5, fp)
+    asphalt = (0.30 + 0.05 * n1 + 0.10 * n2 - 0.09 * patches + 0.12 * spots - 0.07 * stains)[:, None] \
+        * _rgb(1.0, 1.0, 1.02, P)
     # road markings (worn): centre dashes, parking-lane lines, crosswalks next to intersections
     wear = (0.75 + 0.25 * fbm(x, y, 14, 2.0, 3, fp)).clamp(0, 1)
     on_x_street = dy < dx  # the nearest street runs along x
@@ -117,7 +125,8 @@ def _ground(world: W.World, P: Tensor, fp: Tensor) -> Tensor:
     tone = hash_cell(tx, ty, 21)
     grout = ((torch.remainder(x, tile) < 0.035) | (torch.remainder(y, tile) < 0.035)).float() * _edge_fade(0.1, fp)
     d_curb = torch.minimum(dx, dy) - W.ROAD_HALF
-    paving = (0.55 + 0.12 * tone * _edge_fade(tile, fp) + 0.08 * n1 + 0.05 * n2 - 0.15 * grout)
+    dirt = _blobs(fbm(x, y, 22, 0.7, 3, fp), 0.25) * _edge_fade(0.4, fp)
+    paving = (0.52 + 0.2 * tone * _edge_fade(tile, fp) + 0.08 * n1 + 0.08 * n2 - 0.15 * grout - 0.15 * dirt)
     paving = torch.where(d_curb < 0.25, 0.72 + 0.05 * n2, paving)
     side = paving[:, None] * _rgb(1.0, 0.97, 0.92, P)
     # lots between buildings: grass / gravel mix
@@ -147,8 +156,8 @@ def _facade(world: W.World, P: Tensor, N: Tensor, seed: Tensor, anchor: Tensor, 
     roof = N[:, 2].abs() > 0.5
     u = torch.where(N[:, 1].abs() > N[:, 0].abs(), P[:, 0] - anchor[:, 0], P[:, 1] - anchor[:, 1])
     v = P[:, 2]
-    floor_h = 2.8 + 0.8 * h[1]
-    spacing = 1.8 + 1.8 * h[2]
+    floor_h = 2.6 + 0.8 * h[1]
+    spacing = 1.6 + 1.6 * h[2]
     win_w = spacing * (0.35 + 0.3 * h[3])
     win_h = floor_h * (0.4 + 0.25 * h[4])
     g0 = 0.6
@@ -159,7 +168,7 @@ def _facade(world: W.World, P: Tensor, N: Tensor, seed: Tensor, anchor: Tensor, 
     cell = hash_cell(iu + 977 * s0, iv, 41)
     cell2 = hash_cell(iu + 977 * s0, iv, 42)
     ww = win_w * (0.9 + 0.2 * cell2)
-    is_win = (fu.abs() < ww / 2) & (fv.abs() < win_h / 2) & (iv >= 1) & (cell > 0.07)
+    is_win = (fu.abs() < ww / 2) & (fv.abs() < win_h / 2) & (iv >= 1) & (cell > 0.04)
     frame = is_win & ((fu.abs() > ww / 2 - 0.08) | (fv.abs() > win_h / 2 - 0.08))
     # shop fronts on the ground floor: wide windows and a coloured sign band
     shop_cell = hash_cell(torch.floor(u / 5.0) + 977 * s0, s0 * 0, 43)
@@ -170,19 +179,27 @@ def _facade(world: W.World, P: Tensor, N: Tensor, seed: Tensor, anchor: Tensor, 
     mortar = brick & ((torch.remainder(v, 0.075) < 0.012) |
                       (torch.remainder(u + 0.125 * (torch.floor(v / 0.075) % 2), 0.25) < 0.012))
     slab = (iv >= 1) & (torch.remainder(v - g0, floor_h) < 0.18)
-    wall = base * (0.85 + 0.2 * wall_n)[:, None]
+    wall = base * (0.8 + 0.3 * wall_n)[:, None]
+    # dirt and weathering blobs at two scales, posters/graffiti near the ground
+    grime = _blobs(fbm(u, v, 55 + s0 % 11, 0.6, 3, fp), 0.25) * _edge_fade(0.6, fp)
+    flecks = _blobs(fbm(u, v, 56 + s0 % 5, 2.5, 2, fp), 0.4) * _edge_fade(0.2, fp)
+    wall = wall * (1 - 0.35 * grime + 0.3 * flecks)[:, None]
+    poster = (v < 2.4) & (v > 0.4) & (_blobs(fbm(u, v * 2.0, 57 + s0 % 13, 0.5, 2, fp), 0.3, 0.03) > 0.5)
+    poster_col = torch.stack([hash_cell(torch.floor(u / 1.3), s0, 60 + k) for k in range(3)], -1) * 0.85 + 0.1
     wall = wall * (1 - 0.25 * (mortar.float() * _edge_fade(0.075, fp)))[:, None]
     wall = wall * (1 - 0.12 * slab.float() * _edge_fade(0.18, fp))[:, None]
-    glass_t = (0.12 + 0.25 * cell2 + 0.08 * fbm(u, v, 53, 1.0, 2, fp))
-    curtain = (cell > 0.55) & (fv > 0) & (fu.abs() < ww / 2 - 0.15)
+    glass_t = (0.08 + 0.4 * cell2 + 0.1 * fbm(u, v, 53, 1.0, 2, fp))
+    curtain = (cell > 0.5) & (fv > (cell - 0.75) * win_h) & (fu.abs() < ww / 2 - 0.12)
     glass = glass_t[:, None] * _rgb(0.85, 0.95, 1.1, P)
-    glass = torch.where(curtain[:, None], (0.5 + 0.3 * cell)[:, None] * _rgb(0.95, 0.9, 0.8, P), glass)
+    curtain_col = torch.stack([hash_cell(iu + 977 * s0, iv, 45 + k) for k in range(3)], -1) * 0.6 + 0.35
+    glass = torch.where(curtain[:, None], curtain_col, glass)
     sign_col = torch.stack([hash_cell(torch.floor(u / 5.0), s0, 44 + k) for k in range(3)], -1) * 0.8 + 0.1
     win_fade = _edge_fade(0.5, fp)[:, None]
     col = torch.where(is_win[:, None], glass * win_fade + wall * (1 - win_fade), wall)
     col = torch.where(frame[:, None], (0.8 * win_fade + wall * (1 - win_fade)), col)
     col = torch.where(shop[:, None], (0.18 + 0.15 * cell2)[:, None] * _rgb(0.9, 1.0, 1.1, P), col)
     col = torch.where(sign[:, None], sign_col, col)
+    col = torch.where((poster & ~shop & ~sign)[:, None], poster_col, col)
     roof_col = (0.42 + 0.08 * fbm(P[:, 0], P[:, 1], 54, 0.5, 5, fp))[:, None] * _rgb(1, 1, 1, P)
     col = torch.where(roof[:, None], roof_col, col)
     # lit windows at night (emissive)
@@ -304,7 +321,7 @@ def camera_rays(K: np.ndarray, cam_from_world: np.ndarray, height: int, width: i
 
 
 def render_camera(world: W.World, K: np.ndarray, cam_from_world: np.ndarray, height: int, width: int,
-                  device=None, tile: int = 32) -> Rendered:
+                  device=None, tile: int = 64) -> Rendered:
     """Render one pinhole camera (true pose) into RGB, z-depth and camera-frame normals.
 
     Rays are intersected per image tile against only the primitives inside the

@@ -53,6 +53,7 @@ class SfmOptions:
     spatial_max_distance_m: float = 25.0
     max_view_angle_deg: float = 100.0  # spatial pairs must look roughly the same way
     min_num_inliers: int = 15  # two-view geometry
+    max_error_px: float = 4.0  # two-view RANSAC, triangulation and observation filtering (abs. pose: 3×)
     init_min_tri_angle_deg: float = 4.0  # forward motion gives small angles; COLMAP's 16° is for photo collections
     init_min_num_inliers: int = 50  # COLMAP: 100
     abs_pose_min_num_inliers: int = 15  # COLMAP: 30; few features on small images
@@ -212,6 +213,7 @@ def reconstruct(image_root: str | Path, images: Sequence[SfmImage], work_dir: st
         match = pycolmap.FeatureMatchingOptions(num_threads=opts.num_threads, use_gpu=cuda)
         verify = pycolmap.TwoViewGeometryOptions(min_num_inliers=opts.min_num_inliers)
         verify.ransac.random_seed = opts.seed
+        verify.ransac.max_error = opts.max_error_px
         pycolmap.match_image_pairs(db_path, matching_options=match,
                                    pairing_options=pycolmap.ImportedPairingOptions(match_list_path=str(pairs_file)),
                                    verification_options=verify, device=device)
@@ -230,6 +232,11 @@ def reconstruct(image_root: str | Path, images: Sequence[SfmImage], work_dir: st
         mapping.mapper.init_min_tri_angle = opts.init_min_tri_angle_deg
         mapping.mapper.init_min_num_inliers = opts.init_min_num_inliers
         mapping.mapper.abs_pose_min_num_inliers = opts.abs_pose_min_num_inliers
+        mapping.mapper.init_max_error = opts.max_error_px
+        mapping.mapper.filter_max_reproj_error = opts.max_error_px
+        mapping.mapper.abs_pose_max_error = 3 * opts.max_error_px
+        mapping.triangulation.merge_max_reproj_error = opts.max_error_px
+        mapping.triangulation.complete_max_reproj_error = opts.max_error_px
         mapping.mapper.num_threads = opts.num_threads
         mapping.mapper.random_seed = opts.seed
         (work / "models").mkdir()

@@ -238,6 +238,54 @@ def _write_map(world: W.World, path: Path, resolution: float = 0.1) -> None:
     Image.fromarray((mask * 255).astype(np.uint8)).save(path, optimize=False)
 
 
+# --------------------------------------------------------------------------- rendering
+def _render_one(world: W.World, job, root: Path, width: int, height: int, jpeg_quality: int, device) -> None:
+    from PIL import Image
+
+    from . import render as Rd
+
+    filename, K, T, depth_rel, normals_rel = job
+    img = Rd.render_camera(world, K, T, height, width, device=device)
+    jpg = root / filename
+    jpg.parent.mkdir(parents=True, exist_ok=True)
+    Image.fromarray(img.rgb).save(jpg, quality=jpeg_quality)
+    for rel, arr in ((depth_rel, img.depth), (normals_rel, img.normals)):
+        p = root / "truth" / rel
+        p.parent.mkdir(parents=True, exist_ok=True)
+        np.save(p, arr.astype(np.float32))
+
+
+def _worker_init(threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def _worker_run(args) -> str:
+    _render_one(*args)
+    return args[1][0]
+
+
+def _render_jobs(world, jobs, root, width, height, jpeg_quality, device, threads, workers, desc) -> None:
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(jobs), desc=desc, unit="img", disable=not desc)
+    if workers <= 1:
+        for job in jobs:
+            _render_one(world, job, root, width, height, jpeg_quality, device)
+            bar.update()
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        ctx = mp.get_context("spawn" if device and str(device).startswith("cuda") else None)
+        with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=(threads or 1,)) as ex:
+            args = [(world, job, root, width, height, jpeg_quality, device) for job in jobs]
+            for _ in ex.map(_worker_run, args, chunksize=4):
+                bar.update()
+    bar.close()
+
+
 # --------------------------------------------------------------------------- main
 def _config_key(**kw) -> str:
     return hashlib.sha1(json.dumps(kw, sort_keys=True).encode()).hexdigest()[:16]
@@ -245,18 +293,16 @@ def _config_key(**kw) -> str:
 
 def main(out_dir, scenes: int = 2, seed: int = 0, width: int = 400, height: int = 225, *,
          duration: float = 6.0, fps: int = 12, keyframe_hz: float = 2.0, jpeg_quality: int = 92,
-         device: str | None = None, threads: int | None = None, progress: bool = True) -> Path:
+         device: str | None = None, threads: int | None = None, workers: int = 1, progress: bool = True) -> Path:
     """Write the embedded world as a nuScenes tree at `out_dir` and return `out_dir`.
 
     Scenes already rendered with the same settings (truth/progress/<scene>.json) are
-    skipped, so an interrupted run resumes; the tables are rewritten every time."""
+    skipped, so an interrupted run resumes; the tables are rewritten every time.
+    `workers` > 1 renders images in that many processes (one torch thread each): the
+    renderer runs many small tensor ops, so processes scale better than threads."""
     import pyarrow as pa
     import pyarrow.parquet as pq
     import torch
-    from PIL import Image
-    from tqdm import tqdm
-
-    from . import render as Rd
 
     if scenes < 1:
         raise ValueError(f"scenes={scenes}: need at least one scene")
@@ -278,8 +324,8 @@ def main(out_dir, scenes: int = 2, seed: int = 0, width: int = 400, height: int 
     for plan in plans:
         marker = truth / "progress" / f"{plan.name}.json"
         done = marker.exists() and json.loads(marker.read_text()).get("config_key") == key
-        it = plan.frames if done or not progress else tqdm(plan.frames, desc=f"synth {plan.name}", unit="img")
-        for f in it:
+        jobs = []
+        for f in plan.frames:
             stem = Path(f.filename).stem
             depth_rel = f"depth/{f.channel}/{stem}.npy"
             normals_rel = f"normals/{f.channel}/{stem}.npy"
@@ -289,19 +335,13 @@ def main(out_dir, scenes: int = 2, seed: int = 0, width: int = 400, height: int 
                          "K": Ks[f.channel].tolist(), "cam_from_world": T.tolist(),
                          "world_from_ego": f.world_from_ego_true.tolist(),
                          "depth": depth_rel, "normals": normals_rel})
-            if done:
-                continue
-            img = Rd.render_camera(plan.world, Ks[f.channel], T, height, width, device=device)
-            jpg = root / f.filename
-            jpg.parent.mkdir(parents=True, exist_ok=True)
-            Image.fromarray(img.rgb).save(jpg, quality=jpeg_quality)
-            for rel, arr in ((depth_rel, img.depth), (normals_rel, img.normals)):
-                p = truth / rel
-                p.parent.mkdir(parents=True, exist_ok=True)
-                np.save(p, arr.astype(np.float32))
-        if not done:
-            _write_map(plan.world, root / "maps" / f"{_token(seed, 'map', plan.index)}.png")
-            marker.write_text(json.dumps({"config_key": key, "n_images": len(plan.frames)}) + "\n")
+            jobs.append((f.filename, Ks[f.channel], T, depth_rel, normals_rel))
+        if done:
+            continue
+        _render_jobs(plan.world, jobs, root, width, height, jpeg_quality, device, threads, workers,
+                     progress and f"synth {plan.name}")
+        _write_map(plan.world, root / "maps" / f"{_token(seed, 'map', plan.index)}.png")
+        marker.write_text(json.dumps({"config_key": key, "n_images": len(plan.frames)}) + "\n")
 
     tables = build_tables(plans, seed, width, height)
     vdir = root / VERSION
@@ -336,14 +376,15 @@ def configure_cli(parser) -> None:
     parser.add_argument("--fps", type=int, default=12, help="camera frame rate (default 12, as nuScenes)")
     parser.add_argument("--keyframe-hz", type=float, default=2.0, help="keyframe (sample) rate (default 2)")
     parser.add_argument("--device", default=None, help="torch device for rendering (cpu, cuda)")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads per process (default: torch's)")
+    parser.add_argument("--workers", type=int, default=1, help="rendering processes (default 1)")
 
 
 def run_cli(args) -> int:
     try:
         root = main(args.out, scenes=args.scenes, seed=args.seed, width=args.width, height=args.height,
                     duration=args.duration, fps=args.fps, keyframe_hz=args.keyframe_hz, device=args.device,
-                    threads=args.threads)
+                    threads=args.threads, workers=args.workers)
     except ValueError as e:
         raise RubikError(str(e)) from e
     print(f"wrote {root} ({VERSION}, truth in {root / 'truth'})")

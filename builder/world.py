@@ -468,11 +468,18 @@ def intersect(world: World, o: torch.Tensor, d: torch.Tensor, visible: dict[str,
         gap = np.maximum(np.maximum(p.box_lo[idx] - o0, o0 - p.box_hi[idx]), 0.0)
         near = np.linalg.norm(gap, axis=-1) - spread
         order = np.argsort(near, kind="stable")
+        # a downward ray is under the terrain beyond t_under: nothing there can be seen
+        dz = d[:, 2]
+        t_under = torch.where(dz < -1e-9, (o[:, 2] - world.terrain.lo) / -dz.clamp(max=-1e-9), _t(math.inf, dz))
         for g0 in range(0, len(order), box_group):
             grp = order[g0:g0 + box_group]
-            rows = torch.nonzero(best_t > float(near[grp].min()))[:, 0]
+            g_near = float(near[grp].min())
+            g_top = float(p.box_hi[idx[grp], 2].max())
+            # skip rays already stopped before this group, under the ground, or above its roofs
+            live = (torch.minimum(best_t, t_under) > g_near) & ~((dz >= 0) & (o[:, 2] + g_near * dz > g_top))
+            rows = torch.nonzero(live)[:, 0]
             if len(rows) == 0:
-                break
+                continue
             _boxes(p, idx[grp], o[rows], d[rows], rows, take, eps)
 
     # vertical cylinders (side surface only; their tops are above the cameras or under crowns)

@@ -25,8 +25,8 @@ is reduced algebraically to a handful of scalars:
 - The medians are exact without sorting everything: a per-pair histogram finds the
   bin(s) holding the middle rank(s); only the few values in those bins are sorted.
 
-On CPU the per-pixel kernel and the histogram binning are compiled with
-`torch.compile` (one fused loop each) when a call is large enough to pay for it;
+On CPU the per-pixel kernel (including the histogram keys) is compiled with
+`torch.compile` into a single fused loop when a call is large enough to pay for it;
 everything falls back to the same eager code if compilation is unavailable
 (`RUBIK_COVIS_BACKEND=eager` forces it, `=compiled` forces compilation).
 The eager and compiled paths evaluate the same expressions.
@@ -149,9 +149,6 @@ def _prepare_normals(normals, name, depth, inp: _Inputs, K_orig):
 
 # --------------------------------------------------------------------------- per-pixel kernel
 # Per-pair parameters of one direction src -> dst, packed as columns of a (B, 21) tensor.
-_A, _T, _KD, _C, _RZ = slice(0, 9), slice(9, 12), slice(12, 17), 17, slice(18, 21)
-
-
 def _pinhole_inverse(K):
     """Closed-form inverse of (B, 3, 3) [[fx, s, cx], [0, fy, cy], [0, 0, 1]]."""
     fx, s, cx, fy, cy = K[:, 0, 0], K[:, 0, 1], K[:, 0, 2], K[:, 1, 1], K[:, 1, 2]
@@ -167,67 +164,6 @@ def _direction_params(K_src, K_dst, R, t) -> torch.Tensor:
     c = (R[:, :, 2] * t).sum(-1, keepdim=True)
     kd = torch.stack([K_dst[:, 0, 0], K_dst[:, 0, 1], K_dst[:, 0, 2], K_dst[:, 1, 1], K_dst[:, 1, 2]], -1)
     return torch.cat([A.reshape(-1, 9), t, kd, c, R[:, 2, :]], -1)
-
-
-def _direction_kernel(d_src, d_dst, n_src, P, W_src: int, W_dst: int, H_dst: int, tau: float, sin_eps: float):
-    """One direction of SPEC §2 for a batch, on flattened maps.
-
-    d_src (B, Ns), d_dst (B, Nd): depth with NaN where invalid; n_src (B, Ns, 3) or None;
-    P (B, 21) from `_direction_params` (in the compute dtype).
-    Returns labels (B, Ns) uint8 and, NaN off the co-visible pixels, the scale ratio
-    r = max(d1/d2, d2/d1) and the angle (degrees) between the two lines of sight."""
-    Ns = d_src.shape[1]
-    idx = torch.arange(Ns, device=d_src.device)
-    u = (idx % W_src).to(d_src.dtype)
-    v = (idx // W_src).to(d_src.dtype)
-    p = P[:, :, None]  # (B, 21, 1): broadcasts over pixels
-    ax = p[:, 0] * u + p[:, 1] * v + p[:, 2]
-    ay = p[:, 3] * u + p[:, 4] * v + p[:, 5]
-    az = p[:, 6] * u + p[:, 7] * v + p[:, 8]
-    tx, ty, tz = p[:, 9], p[:, 10], p[:, 11]
-    x = d_src * ax + tx
-    y = d_src * ay + ty
-    z = d_src * az + tz
-    iz = 1.0 / z
-    u2 = (p[:, 12] * x + p[:, 13] * y) * iz + p[:, 14]
-    v2 = p[:, 15] * y * iz + p[:, 16]
-    inside = (z > 0) & (u2 >= 0) & (u2 <= W_dst - 1) & (v2 >= 0) & (v2 <= H_dst - 1)
-    uc = torch.where(inside, u2, torch.zeros_like(u2))
-    vc = torch.where(inside, v2, torch.zeros_like(v2))
-    # taps (u0, v0), (u0+1, v0), ... ; clamped so that a sample on the last row/column is valid
-    u0 = torch.clamp(torch.floor(uc), max=W_dst - 2)
-    v0 = torch.clamp(torch.floor(vc), max=H_dst - 2)
-    fu = uc - u0
-    fv = vc - v0
-    i00 = (v0 * W_dst + u0).long()
-    g00 = torch.gather(d_dst, 1, i00)
-    g01 = torch.gather(d_dst, 1, i00 + 1)
-    g10 = torch.gather(d_dst, 1, i00 + W_dst)
-    g11 = torch.gather(d_dst, 1, i00 + (W_dst + 1))
-    d2s = (1 - fv) * ((1 - fu) * g00 + fu * g01) + fv * ((1 - fu) * g10 + fu * g11)
-    c = p[:, 17]
-    d_hat = d2s * (d_src + c) * iz - c
-    consistent = (d_hat - d_src).abs() <= tau * d_src  # False for NaN (invalid tap): occluded
-    if n_src is not None:
-        rn = p[:, 18] * n_src[..., 0] + p[:, 19] * n_src[..., 1] + p[:, 20] * n_src[..., 2]
-        consistent = consistent & ~(rn > sin_eps)  # a NaN normal does not fail the test
-    covis = inside & consistent
-    labels = torch.where(
-        torch.isnan(d_src), INVALID, torch.where(inside, torch.where(covis, COVISIBLE, OCCLUDED), OUTSIDE)
-    ).to(torch.uint8)
-    # distances to the two camera centres and the angle between the lines of sight
-    dist2 = torch.sqrt(x * x + y * y + z * z)
-    ex, ey, ez = x - tx, y - ty, z - tz
-    dist1 = torch.sqrt(ex * ex + ey * ey + ez * ez)
-    ratio = torch.maximum(dist1, dist2) / torch.minimum(dist1, dist2)
-    cx_ = y * tz - z * ty
-    cy_ = z * tx - x * tz
-    cz_ = x * ty - y * tx
-    cross = torch.sqrt(cx_ * cx_ + cy_ * cy_ + cz_ * cz_)
-    dot = x * ex + y * ey + z * ez
-    angle = torch.rad2deg(torch.atan2(cross, dot))
-    nan = torch.full_like(ratio, float("nan"))
-    return labels, torch.where(covis, ratio, nan), torch.where(covis, angle, nan)
 
 
 # Histogram keys for the exact medians. The bit pattern of a non-negative float32,
@@ -248,29 +184,68 @@ def _hist_keys(x, nbins: int):
     return b + rows * (nbins + 1)
 
 
-def _pair_kernel(d1, d2, n1, n2, P12, P21, W1: int, H1: int, W2: int, H2: int, tau: float, sin_eps: float):
-    """Both directions of a batch of pairs on flattened maps (B, N1), (B, N2).
+def _valid(d):
+    return (d > 0) & (d < float("inf"))  # False for NaN too
 
-    Returns labels1, labels2 (uint8), the scale ratios and angles of C12 ∪ C21
-    (B, N1 + N2, NaN elsewhere), their histogram keys and the co-visible counts."""
 
-    def nanify(d):  # invalid depth (<= 0, NaN, ±inf) -> NaN
-        return torch.where((d > 0) & (d < float("inf")), d, torch.full_like(d, float("nan")))
+def _direction_kernel(d_src, d_dst, n_src, P, W_src: int, W_dst: int, H_dst: int, tau: float, sin_eps: float):
+    """One direction of SPEC §2 for a batch, on flattened maps; pure pointwise with
+    same-shape outputs, so that `torch.compile` turns it into a single loop.
 
-    s1, s2 = nanify(d1), nanify(d2)
-    l1, r1, a1 = _direction_kernel(s1, s2, n1, P12, W1, W2, H2, tau, sin_eps)
-    l2, r2, a2 = _direction_kernel(s2, s1, n2, P21, W2, W1, H1, tau, sin_eps)
-    ratio = torch.cat([r1, r2], 1)
-    angle = torch.cat([a1, a2], 1)
-    n_cov = (l1 == COVISIBLE).sum(1) + (l2 == COVISIBLE).sum(1)
+    d_src (B, Ns), d_dst (B, Nd): depth maps as given (invalid = <= 0, NaN, inf);
+    n_src (B, Ns, 3) or None; P (B, 21) from `_direction_params` (compute dtype).
+    Returns (B, Ns): labels (uint8); off the co-visible pixels NaN, else the scale
+    ratio r = max(d1/d2, d2/d1) and the angle (°) between the two lines of sight;
+    and the histogram keys of both (`_hist_keys`)."""
+    Ns = d_src.shape[1]
+    idx = torch.arange(Ns, device=d_src.device)
+    u = (idx % W_src).to(d_src.dtype)
+    v = (idx // W_src).to(d_src.dtype)
+    p = P[:, :, None]  # (B, 21, 1): broadcasts over pixels
+    valid = _valid(d_src)
+    d = torch.where(valid, d_src, torch.ones_like(d_src))  # keeps the arithmetic finite on invalid pixels
+    x = d * (p[:, 0] * u + p[:, 1] * v + p[:, 2]) + p[:, 9]
+    y = d * (p[:, 3] * u + p[:, 4] * v + p[:, 5]) + p[:, 10]
+    z = d * (p[:, 6] * u + p[:, 7] * v + p[:, 8]) + p[:, 11]
+    iz = 1.0 / z
+    u2 = (p[:, 12] * x + p[:, 13] * y) * iz + p[:, 14]
+    v2 = p[:, 15] * y * iz + p[:, 16]
+    inside = valid & (z > 0) & (u2 >= 0) & (u2 <= W_dst - 1) & (v2 >= 0) & (v2 <= H_dst - 1)
+    uc = torch.where(inside, u2, torch.zeros_like(u2))
+    vc = torch.where(inside, v2, torch.zeros_like(v2))
+    # taps (u0, v0), (u0+1, v0), ...; clamped so that a sample on the last row/column stays inside
+    u0 = torch.clamp(torch.floor(uc), max=W_dst - 2)
+    v0 = torch.clamp(torch.floor(vc), max=H_dst - 2)
+    fu = uc - u0
+    fv = vc - v0
+    i00 = (v0 * W_dst + u0).long()
+    g00 = torch.gather(d_dst, 1, i00)
+    g01 = torch.gather(d_dst, 1, i00 + 1)
+    g10 = torch.gather(d_dst, 1, i00 + W_dst)
+    g11 = torch.gather(d_dst, 1, i00 + (W_dst + 1))
+    taps = _valid(g00) & _valid(g01) & _valid(g10) & _valid(g11)
+    d2s = (1 - fv) * ((1 - fu) * g00 + fu * g01) + fv * ((1 - fu) * g10 + fu * g11)
+    c = p[:, 17]
+    d_hat = d2s * (d + c) * iz - c
+    covis = inside & taps & ((d_hat - d).abs() <= tau * d)
+    if n_src is not None:
+        rn = p[:, 18] * n_src[..., 0] + p[:, 19] * n_src[..., 1] + p[:, 20] * n_src[..., 2]
+        covis = covis & ~(rn > sin_eps)  # a NaN normal does not fail the test
+    labels = torch.where(~valid, INVALID, torch.where(inside, torch.where(covis, COVISIBLE, OCCLUDED), OUTSIDE))
+    # distances to the two camera centres and the angle between the lines of sight
+    tx, ty, tz = p[:, 9], p[:, 10], p[:, 11]
+    dist2 = torch.sqrt(x * x + y * y + z * z)
+    ex, ey, ez = x - tx, y - ty, z - tz
+    dist1 = torch.sqrt(ex * ex + ey * ey + ez * ez)
+    ratio = torch.maximum(dist1, dist2) / torch.minimum(dist1, dist2)
+    cx_, cy_, cz_ = y * tz - z * ty, z * tx - x * tz, x * ty - y * tx
+    angle = torch.rad2deg(torch.atan2(torch.sqrt(cx_ * cx_ + cy_ * cy_ + cz_ * cz_), x * ex + y * ey + z * ez))
+    nan = torch.full_like(ratio, float("nan"))
+    ratio = torch.where(covis, ratio, nan)
+    angle = torch.where(covis, angle, nan)
     # keys from the float32-rounded values: rounding is monotone, so keys stay ordered for float64 too
-    k_ratio = _hist_keys(ratio.float(), _NB_RATIO)
-    k_angle = _hist_keys(angle.float() + 1, _NB_ANGLE)
-    return l1, l2, ratio, angle, k_ratio, k_angle, n_cov
-
-
-def _select_keys(keys, lo, hi):
-    return (keys >= lo) & (keys <= hi)
+    return (labels.to(torch.uint8), ratio, angle,
+            _hist_keys(ratio.float(), _NB_RATIO), _hist_keys(angle.float() + 1, _NB_ANGLE))
 
 
 # --------------------------------------------------------------------------- backends
@@ -304,33 +279,41 @@ def _run(fn, *args):
 
 
 # --------------------------------------------------------------------------- exact median
-def _nanmedian_rows(x: torch.Tensor, keys: torch.Tensor, nbins: int, compiled: bool) -> torch.Tensor:
-    """Exact median of the non-NaN values of each row of x (B, M) (mean of the two
-    middle values for an even count, as numpy.median); NaN for an empty row. (B,) float64.
+def _nanmedian_rows(parts, nbins: int) -> torch.Tensor:
+    """Exact median per row of the non-NaN values of several (B, M_i) arrays taken
+    together (mean of the two middle values for an even count, as numpy.median);
+    NaN for an empty row. Returns (B,) float64.
 
-    `keys` (B, M) are `_hist_keys` of x: a histogram gives, per row, the bin(s) that
-    hold the middle rank(s); only the values in those bins are gathered and sorted."""
-    B, M = x.shape
-    flat = keys.reshape(-1)
+    `parts` = [(values, keys)] with keys from `_hist_keys`: one histogram per row
+    gives the bin(s) holding the middle rank(s); only the values in those bins are
+    gathered and sorted."""
+    B = parts[0][0].shape[0]
+    device = parts[0][0].device
     # index_add_ rather than bincount: bincount scans its input twice more for min and max
-    counts = torch.zeros(B * (nbins + 1), dtype=torch.int64, device=x.device)
-    counts.index_add_(0, flat, torch.ones((), dtype=torch.int64, device=x.device).expand(flat.numel()))
+    counts = torch.zeros(B * (nbins + 1), dtype=torch.int64, device=device)
+    one = torch.ones((), dtype=torch.int64, device=device)
+    for _, keys in parts:
+        flat = keys.reshape(-1)
+        counts.index_add_(0, flat, one.expand(flat.numel()))
     cum = counts.reshape(B, nbins + 1)[:, :nbins].cumsum(1)
     n = cum[:, -1]
     last = (n - 1).clamp_min(0)
-    k_lo = (last // 2)[:, None]  # 0-based ranks of the two middle values
-    k_hi = torch.minimum(n // 2, last)[:, None]
-    b_lo = torch.searchsorted(cum, k_lo, right=True)  # first bin whose cumulative count exceeds the rank
-    b_hi = torch.searchsorted(cum, k_hi, right=True)
-    before = torch.where(b_lo > 0, cum.gather(1, (b_lo - 1).clamp_min(0)), torch.zeros_like(b_lo))
-    offset = torch.arange(B, device=x.device)[:, None] * (nbins + 1)
-    lo, hi = (b_lo + offset).to(keys.dtype), (b_hi + offset).to(keys.dtype)
-    sel = _run(_select_keys, keys, lo, hi) if compiled else _select_keys(keys, lo, hi)
-    idx = sel.reshape(-1).nonzero()[:, 0]
-    if idx.numel() == 0:
-        return torch.full((B,), float("nan"), dtype=torch.float64, device=x.device)
-    vals = x.reshape(-1)[idx]
-    row = idx // M
+    k_lo = last // 2  # 0-based ranks of the two middle values
+    k_hi = torch.minimum(n // 2, last)
+    b_lo = torch.searchsorted(cum, k_lo[:, None], right=True)  # first bin whose cumulative count exceeds the rank
+    b_hi = torch.searchsorted(cum, k_hi[:, None], right=True)
+    before = torch.where(b_lo > 0, cum.gather(1, (b_lo - 1).clamp_min(0)), torch.zeros_like(b_lo))[:, 0]
+    offset = torch.arange(B, device=device)[:, None] * (nbins + 1)
+    vals, rows = [], []
+    for x, keys in parts:
+        lo, hi = (b_lo + offset).to(keys.dtype), (b_hi + offset).to(keys.dtype)
+        sel = (keys >= lo) & (keys <= hi)
+        idx = sel.reshape(-1).nonzero()[:, 0]
+        vals.append(x.reshape(-1)[idx])
+        rows.append(idx // x.shape[1])
+    vals, row = torch.cat(vals), torch.cat(rows)
+    if vals.numel() == 0:
+        return torch.full((B,), float("nan"), dtype=torch.float64, device=device)
     # sort the candidates by (row, value): a value sort, then a stable sort by row
     order = torch.argsort(vals, stable=True)
     vals, row = vals[order], row[order]
@@ -338,8 +321,8 @@ def _nanmedian_rows(x: torch.Tensor, keys: torch.Tensor, nbins: int, compiled: b
     per_row = torch.bincount(row, minlength=B)
     start = per_row.cumsum(0) - per_row
     top = vals.numel() - 1
-    v_lo = vals[(start + k_lo[:, 0] - before[:, 0]).clamp(0, top)].double()
-    v_hi = vals[(start + k_hi[:, 0] - before[:, 0]).clamp(0, top)].double()
+    v_lo = vals[(start + k_lo - before).clamp(0, top)].double()
+    v_hi = vals[(start + k_hi - before).clamp(0, top)].double()
     med = (v_lo + v_hi) / 2
     return torch.where(n == 0, torch.full_like(med, float("nan")), med)
 
@@ -354,7 +337,7 @@ def _normals(inp: _Inputs, which: int):
 
 
 def _maps(inp: _Inputs):
-    """Run the per-pixel kernel of both directions; see `_pair_kernel` for the outputs."""
+    """Run the per-pixel kernel in both directions; see `_direction_kernel` for the outputs."""
     B, H1, W1 = inp.d1.shape
     _, H2, W2 = inp.d2.shape
     R, t = inp.T[:, :3, :3], inp.T[:, :3, 3]
@@ -364,9 +347,11 @@ def _maps(inp: _Inputs):
     n1 = _normals(inp, 1).reshape(B, -1, 3)
     n2 = _normals(inp, 2).reshape(B, -1, 3)
     compiled = _use_compiled(inp.device, B * (H1 * W1 + H2 * W2))
-    args = (inp.d1.reshape(B, -1), inp.d2.reshape(B, -1), n1, n2, P12, P21, W1, H1, W2, H2, inp.tau, inp.sin_eps)
-    out = _run(_pair_kernel, *args) if compiled else _pair_kernel(*args)
-    return out, compiled
+    kernel = (lambda *a: _run(_direction_kernel, *a)) if compiled else _direction_kernel
+    d1, d2 = inp.d1.reshape(B, -1), inp.d2.reshape(B, -1)
+    out1 = kernel(d1, d2, n1, P12, W1, W2, H2, inp.tau, inp.sin_eps)
+    out2 = kernel(d2, d1, n2, P21, W2, W1, H1, inp.tau, inp.sin_eps)
+    return out1, out2, compiled
 
 
 def _finish_labels(lab, inp: _Inputs, H: int, W: int):
@@ -386,7 +371,7 @@ def covisibility_maps(depth1, depth2, K1, K2, cam2_from_cam1, normals1=None, nor
     (B, 4, 4), x2 = R x1 + t; normals: (…, H, W, 3) unit, camera frame, facing the
     camera; computed from depth with `normals_from_depth` when not given."""
     inp = _prepare(depth1, depth2, K1, K2, cam2_from_cam1, normals1, normals2, tau, eps_deg)
-    (l1, l2, *_), _ = _maps(inp)
+    (l1, *_), (l2, *_), _ = _maps(inp)
     return (_finish_labels(l1, inp, *inp.d1.shape[1:]), _finish_labels(l2, inp, *inp.d2.shape[1:]))
 
 
@@ -395,12 +380,13 @@ def pair_criteria(depth1, depth2, K1, K2, cam2_from_cam1, normals1=None, normals
     """Overlap (%), scale ratio and viewpoint angle (°) of each pair (SPEC §3), with
     the two co-visibility maps. Same inputs as `covisibility_maps`."""
     inp = _prepare(depth1, depth2, K1, K2, cam2_from_cam1, normals1, normals2, tau, eps_deg)
-    (l1, l2, ratio, angle, k_ratio, k_angle, n_cov), compiled = _maps(inp)
+    (l1, r1, a1, kr1, ka1), (l2, r2, a2, kr2, ka2), _ = _maps(inp)
     B, H1, W1 = inp.d1.shape
     _, H2, W2 = inp.d2.shape
+    n_cov = (l1 == COVISIBLE).sum(1) + (l2 == COVISIBLE).sum(1)
     overlap = n_cov.double() * (100.0 / (H1 * W1 + H2 * W2))
-    scale = _nanmedian_rows(ratio, k_ratio, _NB_RATIO, compiled)
-    angle = _nanmedian_rows(angle, k_angle, _NB_ANGLE, compiled)
+    scale = _nanmedian_rows([(r1, kr1), (r2, kr2)], _NB_RATIO)  # over C12 ∪ C21
+    angle = _nanmedian_rows([(a1, ka1), (a2, ka2)], _NB_ANGLE)
     if inp.batched:
         conv = (lambda x: x.cpu().numpy()) if inp.numpy else (lambda x: x)
         values = [conv(overlap), conv(scale), conv(angle)]

@@ -233,10 +233,18 @@ def test_noise_model_edge_blur(tmp_path):
 
 
 # --------------------------------------------------------------------------- the embedded world
+def _subset(world_root, lifted_dir, n=12):
+    """The first `n` inlier images (two timestamps of the six cameras): native-resolution
+    normals are the slow part, the round trip does not need every image."""
+    return [it.request.filename for it in depth_stage.lifted_images(world_root, lifted_dir)[:n]]
+
+
 @pytest.fixture(scope="module")
 def truth_cache(world_root, lifted_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("depth")
-    return depth_stage.main(world_root, lifted_dir, out, provider="truth", resolution=None, progress=False), out
+    subset = _subset(world_root, lifted_dir)
+    return depth_stage.main(world_root, lifted_dir, out, provider="truth", resolution=None, progress=False,
+                            images=subset), subset
 
 
 def _truth_rows(world_root):
@@ -246,9 +254,9 @@ def _truth_rows(world_root):
 
 
 def test_truth_round_trip_and_normals(world_root, lifted_dir, truth_cache):
-    cache, _ = truth_cache
-    items = depth_stage.lifted_images(world_root, lifted_dir)
-    assert items and cache.name.startswith("truth-native-")
+    cache, subset = truth_cache
+    items = [it for it in depth_stage.lifted_images(world_root, lifted_dir) if it.request.filename in subset]
+    assert len(items) == len(subset) > 0 and cache.name.startswith("truth-native-")
     rows = _truth_rows(world_root)
     errs = []
     for it in items:
@@ -318,19 +326,18 @@ def test_composite_truth_depth_dav2_normals(world_root, lifted_dir, tiny_dav2, t
     conf = {"depth": "truth",
             "normals": {"provider": "depth-anything-v2",
                         "conf": {"model": str(tiny_dav2), "local_files_only": True, "device": "cpu"}}}
-    items = depth_stage.lifted_images(world_root, lifted_dir)
-    scene = items[0].scene
+    subset = _subset(world_root, lifted_dir, n=6)
+    run = dict(resolution=(80, 45), images=subset, progress=False)
     with warnings.catch_warnings():  # fallback images warn; the index is checked below
         warnings.simplefilter("ignore", UserWarning)
         cache = depth_stage.main(world_root, lifted_dir, tmp_path / "d", provider="composite", provider_conf=conf,
-                                 resolution=(80, 45), scenes=[scene], progress=False)
-    truth = depth_stage.main(world_root, lifted_dir, tmp_path / "d", provider="truth", resolution=(80, 45),
-                             scenes=[scene], progress=False)
+                                 **run)
+    truth = depth_stage.main(world_root, lifted_dir, tmp_path / "d", provider="truth", **run)
     index = pq.read_table(cache / depth_stage.INDEX_FILE).to_pylist()
     sources = {r["filename"]: r["normals_source"] for r in index}
     # which images the network can be aligned on, computed independently
     dav2 = dp.make_provider("depth-anything-v2", conf["normals"]["conf"])
-    reqs = [it.request for it in items if it.scene == scene]
+    reqs = [it.request for it in depth_stage.lifted_images(world_root, lifted_dir) if it.request.filename in subset]
     ref = dp.make_provider("truth", root=world_root).predict_depth(reqs, (80, 45))
     _, failures = dav2.align(dav2.raw(reqs, (80, 45)), ref, reqs)
     assert sources == {r.filename: "truth" if f else "depth-anything-v2" for r, f in zip(reqs, failures)}
@@ -348,8 +355,7 @@ def test_composite_truth_depth_dav2_normals(world_root, lifted_dir, tiny_dav2, t
     if "truth" in sources.values():
         strict = {**conf, "on_normals_failure": "error"}
         with pytest.raises(InputDataError, match="on_normals_failure"):
-            depth_stage.main(world_root, lifted_dir, tmp_path / "e", provider="composite", provider_conf=strict,
-                             resolution=(80, 45), scenes=[scene], progress=False)
+            depth_stage.main(world_root, lifted_dir, tmp_path / "e", provider="composite", provider_conf=strict, **run)
 
 
 def test_composite_normals_aligned_to_depth_provider(tiny_dav2, tmp_path):

@@ -182,3 +182,45 @@ def test_config_and_errors(world_root, tmp_path):
         lift.main(world_root, tmp_path / "x", scenes=["scene-does-not-exist"], progress=False)
     with pytest.raises(Exception, match="no lifting result"):
         lift.load_lifted(tmp_path / "x", "scene-0000")
+
+
+# --------------------------------------------------------------------------- SfM helpers (no world needed)
+def _fake_images(n_steps=6, yaws=(0.0, 90.0, 180.0)):
+    from types import SimpleNamespace
+
+    from rubik_dataset.geometry import make_pose, yaw_rotation
+
+    cv = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]])  # ego -> OpenCV
+    out = []
+    for k in range(n_steps):
+        for c, yaw in enumerate(yaws):
+            R = (yaw_rotation(np.deg2rad(yaw)) @ cv.T).T
+            centre = np.array([2.0 * k, 0.0, 1.5])
+            out.append(SimpleNamespace(filename=f"samples/CAM_{c}/{k}.jpg", channel=f"CAM_{c}", timestamp=k * 100_000,
+                                       width=320, height=180, K=np.eye(3), cam_from_world=make_pose(R, -R @ centre)))
+    return out
+
+
+def test_select_pairs_sequential_and_spatial():
+    from rubik_dataset.builder.sfm import SfmOptions, select_pairs
+
+    ims = _fake_images()
+    seq_only = select_pairs(ims, SfmOptions(sequential_overlap=2, spatial_neighbors=0))
+    # within each of the 3 channels: (k, k+1), (k, k+2) -> 5 + 4 pairs
+    assert len(seq_only) == 3 * 9
+    assert all(ims[i].channel == ims[j].channel for i, j in seq_only)
+    both = select_pairs(ims, SfmOptions(sequential_overlap=2, spatial_neighbors=3, max_view_angle_deg=100.0))
+    # spatial pairs link channels 90° apart, never cameras looking opposite ways (0° and 180°)
+    cross = {frozenset((ims[i].channel, ims[j].channel)) for i, j in both if ims[i].channel != ims[j].channel}
+    assert cross == {frozenset(("CAM_0", "CAM_1")), frozenset(("CAM_1", "CAM_2"))}
+    assert all(i < j for i, j in both) and len(set(both)) == len(both)
+
+
+def test_colmap_principal_point_convention():
+    from rubik_dataset.builder.sfm import colmap_camera_params
+
+    K = np.array([[200.0, 0, 159.5], [0, 210.0, 89.5], [0, 0, 1]])
+    assert [float(v) for v in colmap_camera_params(K).split(",")] == [200.0, 210.0, 160.0, 90.0]
+    K[0, 1] = 1.0
+    with pytest.raises(Exception, match="skew"):
+        colmap_camera_params(K)

@@ -133,12 +133,12 @@ def test_kornia_loftr_plumbing_with_random_weights():
     import torch
 
     torch.manual_seed(0)
-    im1, im2, _ = _textured_pair(120, 160)
+    im1, im2, _ = _textured_pair(96, 128)
     m = KorniaLoFTR(model=KF.LoFTR(pretrained=None), max_size=None, device="cpu")
     out = m.match(im1, im2)
     assert isinstance(out, Matches) and out.kpts1.shape[1] == 2 and len(out.kpts1) == len(out.kpts2)
     if len(out.kpts1):
-        assert (out.kpts1 >= -0.5).all() and (out.kpts1[:, 0] <= 159.5).all()
+        assert (out.kpts1 >= -0.5).all() and (out.kpts1[:, 0] <= 127.5).all()
 
 
 def test_kornia_disk_lightglue_plumbing_with_random_weights():

@@ -1,1 +1,14 @@
-"""Reference evaluator: matchers -> relative poses -> metric scale -> per-pair results -> report."""
+"""Reference evaluator: matchers -> relative poses -> metric scale -> per-pair results -> report.
+
+Modules (none imports the builder; heavy libraries are imported where used):
+    pose.py         estimate_relative_pose (MAGSAC++ essential matrix; modes paper / normalized / pixel)
+    scale.py        recover_metric_scale (methods paper / huber / ransac), keypoints_to_depth
+    metrics.py      pose errors, success, AUC
+    matchers.py     Matcher protocol, registry, sift / orb / oracle, kornia and vismatch adapters
+    data.py         reading pairs and depth maps from a release
+    run.py          `rubik eval` (per-pair results, resumable)
+    predictions.py  `rubik eval --predictions` for pose-regressing methods
+    aggregate.py    SPEC §5 aggregation, AUCs, bootstrap CIs
+    report.py       `rubik report` (tables and figures)
+    synthetic.py    two-view problems with known answers (tests, benchmarks)
+"""

@@ -1,0 +1,363 @@
+"""Co-visibility maps and criteria (SPEC §2–3) on analytic scenes with closed-form answers."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from rubik_dataset import covisibility as cv
+from rubik_dataset.covisibility import COVISIBLE, INVALID, OCCLUDED, OUTSIDE, covisibility_maps, pair_criteria
+from rubik_dataset.geometry import invert_pose, make_pose
+
+W, H, F = 64, 48, 50.0
+K = np.array([[F, 0, (W - 1) / 2], [0, F, (H - 1) / 2], [0, 0, 1.0]])
+
+
+def rays(K=K, h=H, w=W):
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    return np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T  # z = 1
+
+
+def plane_depth(n, d, K=K, h=H, w=W):
+    """z-depth of the plane n·X = d (camera frame), inf where the ray misses it."""
+    with np.errstate(divide="ignore"):
+        s = d / (rays(K, h, w) @ np.asarray(n, np.float64))
+    return np.where(s > 0, s, np.inf)
+
+
+def plane_normals(n, d, h=H, w=W):
+    n = np.asarray(n, np.float64) / np.linalg.norm(n)
+    n = -n if d > 0 else n  # facing the camera: n·X = d < 0
+    return np.broadcast_to(n, (h, w, 3)).copy()
+
+
+def plane_in_cam2(n, d, T):
+    """Plane n·X1 = d in camera 1 -> (n2, d2) in camera 2 (x2 = R x1 + t)."""
+    R, t = T[:3, :3], T[:3, 3]
+    n2 = R @ np.asarray(n, np.float64)
+    return n2, d + n2 @ t
+
+
+def pose_from_centre(R, c):
+    R = np.asarray(R, np.float64)
+    return np.asarray(make_pose(R, -R @ np.asarray(c, np.float64)))
+
+
+def rot_y(deg):
+    a = math.radians(deg)
+    return np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+
+
+def plane_pair(n, d, T):
+    n2, d2 = plane_in_cam2(n, d, T)
+    return (plane_depth(n, d), plane_depth(n2, d2), plane_normals(n, d), plane_normals(n2, d2))
+
+
+def closed_form_criteria(X1_sets, c2):
+    """Median scale ratio and angle over the given camera-1 points (SPEC §3)."""
+    X1 = np.concatenate(X1_sets)
+    d1 = np.linalg.norm(X1, axis=-1)
+    d2 = np.linalg.norm(X1 - c2, axis=-1)
+    ang = np.degrees(np.arccos(np.clip((X1 * (X1 - c2)).sum(-1) / (d1 * d2), -1, 1)))
+    return np.median(np.maximum(d1 / d2, d2 / d1)), np.median(ang)
+
+
+# --------------------------------------------------------------------------- analytic scenes
+def test_fronto_parallel_plane_sideways_motion():
+    b, Z = 2.1, 10.0  # image shift f b / Z = 10.5 px: no pixel lands on a border
+    T = pose_from_centre(np.eye(3), [b, 0, 0])
+    D1, D2, N1, N2 = plane_pair([0, 0, 1], Z, T)
+    crit = pair_criteria(D1, D2, K, K, T, N1, N2)
+    u = np.arange(W)
+    cols1 = u - F * b / Z >= 0  # image-1 columns seen by camera 2
+    cols2 = u + F * b / Z <= W - 1
+    assert (crit.labels1 == np.where(cols1, COVISIBLE, OUTSIDE)[None, :]).all()
+    assert (crit.labels2 == np.where(cols2, COVISIBLE, OUTSIDE)[None, :]).all()
+    assert crit.overlap_pct == pytest.approx(100 * (53 + 53) / (2 * 64))
+    X1a = (Z * rays())[:, cols1].reshape(-1, 3)
+    X1b = (Z * rays())[:, cols2].reshape(-1, 3) + [b, 0, 0]  # image-2 points in camera-1 coordinates
+    scale, angle = closed_form_criteria([X1a, X1b], np.array([b, 0, 0]))
+    assert crit.scale_ratio == pytest.approx(scale, rel=1e-9)
+    assert crit.viewpoint_deg == pytest.approx(angle, rel=1e-9)
+    # the pair is symmetric, so the median ray is the centre one: angle ≈ 2 atan(b / 2Z)
+    assert crit.viewpoint_deg == pytest.approx(math.degrees(2 * math.atan(b / 2 / Z)), rel=0.02)
+
+
+def test_pure_rotation_scale_one_angle_zero():
+    T = np.asarray(make_pose(rot_y(12.0), np.zeros(3)))
+    D1, D2, N1, N2 = plane_pair([0.1, 0, 1], 10.0, T)
+    crit = pair_criteria(D1, D2, K, K, T, N1, N2)
+    assert crit.scale_ratio == pytest.approx(1.0, abs=1e-12)
+    assert crit.viewpoint_deg == pytest.approx(0.0, abs=1e-5)
+    assert crit.overlap_pct > 40
+    # a rotation by 12° about y shifts columns by ≈ f tan(12°) ≈ 10.6 px
+    assert (crit.labels1[:, -5:] == OUTSIDE).all() and (crit.labels1[:, :40] == COVISIBLE).all()
+
+
+def test_forward_motion_towards_wall():
+    Z, fwd = 20.0, 5.0
+    T = pose_from_centre(np.eye(3), [0, 0, fwd])
+    D1, D2, N1, N2 = plane_pair([0, 0, 1], Z, T)
+    crit = pair_criteria(D1, D2, K, K, T, N1, N2)
+    # image 2 sees only the centre of image 1, magnified by Z / (Z - fwd)
+    mag = Z / (Z - fwd)
+    v, u = np.mgrid[0:H, 0:W]
+    seen1 = (np.abs(u - K[0, 2]) * mag <= (W - 1) / 2) & (np.abs(v - K[1, 2]) * mag <= (H - 1) / 2)
+    assert (crit.labels1 == np.where(seen1, COVISIBLE, OUTSIDE)).all()
+    assert (crit.labels2 == COVISIBLE).all()
+    assert crit.overlap_pct == pytest.approx(100 * (seen1.sum() + H * W) / (2 * H * W))
+    X1a = (Z * rays())[seen1]
+    X1b = ((Z - fwd) * rays()).reshape(-1, 3) + [0, 0, fwd]
+    scale, angle = closed_form_criteria([X1a, X1b], np.array([0, 0, fwd]))
+    assert crit.scale_ratio == pytest.approx(scale, rel=1e-9)
+    assert crit.viewpoint_deg == pytest.approx(angle, rel=1e-9)
+    assert crit.scale_ratio == pytest.approx(mag, rel=0.02)  # ratio of the distances to the wall
+
+
+def _box_scene(c2x):
+    """Background plane Z=10 and a square patch Z=5, |x|,|y| <= 0.5 (camera-1 frame); camera 2 at (c2x, 0, 0)."""
+    def render(cx):
+        r = rays()
+        on_patch = (np.abs(cx + 5 * r[..., 0]) <= 0.5) & (np.abs(5 * r[..., 1]) <= 0.5)
+        return np.where(on_patch, 5.0, 10.0), on_patch
+
+    D1, patch1 = render(0.0)
+    D2, patch2 = render(c2x)
+    N = plane_normals([0, 0, 1], 10.0)
+    return D1, D2, N, patch1, patch2
+
+
+def test_occluding_box_labels():
+    c2x = 1.0
+    T = pose_from_centre(np.eye(3), [c2x, 0, 0])
+    D1, D2, N, patch1, patch2 = _box_scene(c2x)
+    lab1, lab2 = covisibility_maps(D1, D2, K, K, T, N, N)
+    # where each image-1 pixel lands in image 2, and what its 4 bilinear taps see
+    X2 = D1[..., None] * rays() - [c2x, 0, 0]
+    u2 = F * X2[..., 0] / X2[..., 2] + K[0, 2]
+    v2 = F * X2[..., 1] / X2[..., 2] + K[1, 2]
+    inside = (u2 >= 0) & (u2 <= W - 1)
+    u0 = np.clip(np.floor(np.where(inside, u2, 0)), 0, W - 2).astype(int)
+    v0 = np.clip(np.floor(v2), 0, H - 2).astype(int)
+    taps = np.stack([patch2[v0, u0], patch2[v0, u0 + 1], patch2[v0 + 1, u0], patch2[v0 + 1, u0 + 1]])
+    all_patch, no_patch = taps.all(0), ~taps.any(0)
+    bg = ~patch1
+    expect_occluded = inside & bg & all_patch  # background hidden behind the patch from camera 2
+    expect_covisible = inside & ((bg & no_patch) | (patch1 & all_patch))
+    assert expect_occluded.sum() > 20
+    assert (lab1[expect_occluded] == OCCLUDED).all()
+    assert (lab1[expect_covisible] == COVISIBLE).all()
+    assert (lab1[~inside] == OUTSIDE).all()
+    # the occluded region is the background strip just right of the patch, as seen in image 1
+    rows = np.where(expect_occluded.any(1))[0]
+    assert set(np.unique(lab1[rows][:, :][expect_occluded[rows]])) == {OCCLUDED}
+    assert OCCLUDED in lab2  # and symmetrically behind the patch seen from camera 1
+
+
+def test_back_facing_plane_fails_the_normal_test():
+    # camera 2 looks back at the plane Z = 10 from behind it (Z = 20): depths agree, normals do not
+    T = pose_from_centre(np.diag([-1.0, 1.0, -1.0]), [0, 0, 20])
+    D1, D2, N1, N2 = plane_pair([0, 0, 1], 10.0, T)
+    N2 = -N2  # camera 2 sees the back face: its surface normal faces camera 2 ...
+    N1_seen_by_2 = N1  # ... but image-1 normals face camera 1, i.e. away from camera 2
+    crit = pair_criteria(D1, D2, K, K, T, N1_seen_by_2, N2)
+    assert (crit.labels1 == OCCLUDED).all() and (crit.labels2 == OCCLUDED).all()
+    assert crit.overlap_pct == 0.0 and math.isnan(crit.scale_ratio) and math.isnan(crit.viewpoint_deg)
+    # without the normal test (eps = -inf is not allowed; use normals that face both cameras) it is co-visible
+    sideways = np.broadcast_to([1.0, 0.0, 0.0], N1.shape)
+    lab1, _ = covisibility_maps(D1, D2, K, K, T, sideways, sideways)
+    assert (lab1 == COVISIBLE).all()
+    # normals computed from depth (not given) face their own camera and fail the same way
+    lab1, lab2 = covisibility_maps(D1, D2, K, K, T)
+    assert (lab1 == OCCLUDED).all() and (lab2 == OCCLUDED).all()
+
+
+def test_grazing_normal_threshold():
+    # (R N1).z = sin(angle); occluded iff > sin(eps)
+    T = pose_from_centre(np.eye(3), [0.5, 0, 0])
+    D1, D2, N1, N2 = plane_pair([0, 0, 1], 10.0, T)
+    for deg, expected in ((4.0, COVISIBLE), (6.0, OCCLUDED)):
+        a = math.radians(deg)
+        n = np.broadcast_to([math.cos(a), 0.0, math.sin(a)], N1.shape)
+        lab1, _ = covisibility_maps(D1, D2, K, K, T, n, N2)
+        assert (lab1[:, 20:] == expected).all(), deg
+
+
+def test_sky_and_invalid_depth_are_label_3_and_count_in_the_overlap():
+    T = np.eye(4)
+    D1, D2, N1, N2 = plane_pair([0, 0, 1], 10.0, T)
+    D1 = D1.copy()
+    D1[:12] = np.inf  # sky: a quarter of the rows
+    D1[12, :4] = [0.0, -1.0, np.nan, -np.inf]
+    crit = pair_criteria(D1, D2, K, K, T, N1, N2)
+    assert (crit.labels1[:12] == INVALID).all() and (crit.labels1[12, :4] == INVALID).all()
+    assert (crit.labels1[13:] == COVISIBLE).all()
+    # image-2 pixels over the sky find an invalid sample: occluded
+    assert (crit.labels2[:11] == OCCLUDED).all() and (crit.labels2[14:] == COVISIBLE).all()
+    n1 = (crit.labels1 == COVISIBLE).sum()
+    n2 = (crit.labels2 == COVISIBLE).sum()
+    assert crit.overlap_pct == pytest.approx(100 * (n1 + n2) / (2 * H * W))
+    assert crit.scale_ratio == pytest.approx(1.0) and crit.viewpoint_deg == pytest.approx(0.0, abs=1e-6)
+    assert not math.isnan(crit.scale_ratio)
+
+
+def test_camera_looking_away_sees_nothing():
+    T = np.asarray(make_pose(rot_y(180.0), np.zeros(3)))
+    D1, _, N1, _ = plane_pair([0, 0, 1], 10.0, np.eye(4))
+    crit = pair_criteria(D1, D1, K, K, T, N1, N1)
+    assert (crit.labels1 == OUTSIDE).all() and (crit.labels2 == OUTSIDE).all()
+    assert crit.overlap_pct == 0.0
+    assert math.isnan(crit.scale_ratio) and math.isnan(crit.viewpoint_deg)
+
+
+# --------------------------------------------------------------------------- against the literal SPEC transcription
+def _random_scene(seed, K2=K, h2=H, w2=W):
+    rng = np.random.default_rng(seed)
+    T = pose_from_centre(rot_y(rng.uniform(-15, 15)), [rng.uniform(-1, 1), rng.uniform(-0.2, 0.2), rng.uniform(-1, 3)])
+    n, d = np.array([rng.uniform(-0.3, 0.3), -0.2, 1.0]), 8.0
+    D1 = plane_depth(n, d) * (1 + 0.03 * np.sin(np.arange(W) / 3.0))[None]  # bumps: some depth tests fail
+    D1[:5] = np.inf
+    n2, d2 = plane_in_cam2(n, d, T)
+    D2 = plane_depth(n2, d2, K2, h2, w2)
+    D2[h2 // 2: h2 // 2 + 4, w2 // 3: w2 // 2] = 3.0  # an occluder only image 2 sees
+    return D1, D2, T, plane_normals(n, d), plane_normals(n2, d2, h2, w2)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_matches_reference_transcription(seed):
+    D1, D2, T, N1, N2 = _random_scene(seed)
+    ref = cv.reference_pair_criteria(D1, D2, K, K, T, N1, N2)
+    crit = pair_criteria(D1, D2, K, K, T, N1, N2)
+    assert (crit.labels1 == ref[3]).all() and (crit.labels2 == ref[4]).all()
+    assert len(np.unique(ref[3])) >= 3
+    assert crit.overlap_pct == pytest.approx(ref[0], abs=1e-12)
+    assert crit.scale_ratio == pytest.approx(ref[1], rel=1e-12)
+    assert crit.viewpoint_deg == pytest.approx(ref[2], rel=1e-10)
+
+
+def test_different_sizes_and_intrinsics():
+    w2, h2 = 90, 40
+    K2 = np.array([[70.0, 0, 44.0], [0, 65.0, 20.5], [0, 0, 1]])
+    D1, D2, T, N1, N2 = _random_scene(3, K2, h2, w2)
+    ref = cv.reference_pair_criteria(D1, D2, K, K2, T, N1, N2)
+    crit = pair_criteria(D1, D2, K, K2, T, N1, N2)
+    assert crit.labels1.shape == (H, W) and crit.labels2.shape == (h2, w2)
+    assert (crit.labels1 == ref[3]).all() and (crit.labels2 == ref[4]).all()
+    assert crit.overlap_pct == pytest.approx(ref[0]) and crit.scale_ratio == pytest.approx(ref[1], rel=1e-12)
+
+
+def test_float32_labels_agree_with_float64():
+    D1, D2, T, N1, N2 = _random_scene(4)
+    c64 = pair_criteria(D1, D2, K, K, T, N1, N2)
+    f = np.float32
+    c32 = pair_criteria(D1.astype(f), D2.astype(f), K, K, T, N1.astype(f), N2.astype(f))
+    assert (c64.labels1 == c32.labels1).all() and (c64.labels2 == c32.labels2).all()
+    assert c32.scale_ratio == pytest.approx(c64.scale_ratio, rel=1e-6)
+    assert c32.viewpoint_deg == pytest.approx(c64.viewpoint_deg, rel=1e-5)
+
+
+# --------------------------------------------------------------------------- properties
+def test_swapping_images_swaps_maps_and_keeps_criteria():
+    D1, D2, T, N1, N2 = _random_scene(5)
+    a = pair_criteria(D1, D2, K, K, T, N1, N2)
+    b = pair_criteria(D2, D1, K, K, np.asarray(invert_pose(T)), N2, N1)
+    assert (a.labels1 == b.labels2).all() and (a.labels2 == b.labels1).all()
+    assert a.overlap_pct == pytest.approx(b.overlap_pct, abs=1e-12)
+    assert a.scale_ratio == pytest.approx(b.scale_ratio, rel=1e-9)
+    assert a.viewpoint_deg == pytest.approx(b.viewpoint_deg, rel=1e-9)
+
+
+def test_batching_invariance_and_torch_io():
+    scenes = [_random_scene(s) for s in (6, 7, 8)]
+    D1, D2, T, N1, N2 = (torch.from_numpy(np.stack(x)) for x in zip(*scenes))
+    batch = pair_criteria(D1, D2, torch.from_numpy(K), torch.from_numpy(K), T, N1, N2)
+    assert isinstance(batch.overlap_pct, torch.Tensor) and batch.overlap_pct.shape == (3,)
+    assert batch.labels1.dtype == torch.uint8 and batch.labels1.shape == (3, H, W)
+    for i, s in enumerate(scenes):
+        one = pair_criteria(*s[:2], K, K, *s[2:])
+        assert isinstance(one.overlap_pct, float) and isinstance(one.labels1, np.ndarray)
+        assert (batch.labels1[i].numpy() == one.labels1).all() and (batch.labels2[i].numpy() == one.labels2).all()
+        assert float(batch.overlap_pct[i]) == one.overlap_pct
+        assert float(batch.scale_ratio[i]) == one.scale_ratio
+        assert float(batch.viewpoint_deg[i]) == one.viewpoint_deg
+    # per-pair K and a NumPy batch give NumPy arrays
+    Kb = np.stack([K] * 3)
+    nb = pair_criteria(D1.numpy(), D2.numpy(), Kb, Kb, T.numpy(), N1.numpy(), N2.numpy())
+    assert isinstance(nb.scale_ratio, np.ndarray) and nb.scale_ratio.dtype == np.float64
+    np.testing.assert_array_equal(nb.scale_ratio, batch.scale_ratio.numpy())
+
+
+def test_exact_median():
+    rng = np.random.default_rng(0)
+    rows = [rng.uniform(1, 1.001, 501),            # concentrated: many values per bin
+            np.full(64, 1.25),                     # ties only
+            rng.lognormal(0.5, 1.0, 1000) + 1,     # wide, with values beyond the last bin (> 64)
+            np.array([2.0, 3.0]),                  # even count: mean of the middle two
+            np.array([], dtype=np.float64)]        # empty: NaN
+    M = 1200
+    x = np.full((len(rows), M), np.nan)
+    for i, r in enumerate(rows):
+        x[i, rng.permutation(M)[: r.size]] = r
+    xt = torch.from_numpy(x)
+    left, right = xt[:, :700], xt[:, 700:]  # the union of two parts, as for C12 ∪ C21
+    parts = [(p, cv._hist_keys(p.float(), cv._NB_RATIO)) for p in (left, right)]
+    med = cv._nanmedian_rows(parts, cv._NB_RATIO).numpy()
+    for i, r in enumerate(rows):
+        if r.size:
+            assert med[i] == np.median(r), i
+        else:
+            assert math.isnan(med[i])
+
+
+# --------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize("kwargs, match", [
+    ({"depth1": np.ones((H, W), np.int32)}, "depth1: expected floating-point"),
+    ({"depth2": np.ones((2, H, W))}, "depth1 .* and depth2"),
+    ({"depth1": np.ones(W)}, "depth1: expected a depth map"),
+    ({"K1": np.eye(2)}, "K1: expected a 3×3"),
+    ({"K2": np.array([[50.0, 0, 30], [0, 50, 20], [0.1, 0, 1]])}, "K2: expected a pinhole"),
+    ({"cam2_from_cam1": np.diag([2.0, 1, 1, 1])}, "cam2_from_cam1: rotation part is not orthonormal"),
+    ({"cam2_from_cam1": np.eye(3)}, "cam2_from_cam1: expected a 4×4"),
+    ({"normals1": np.zeros((H, W))}, "normals1: expected shape"),
+    ({"tau": -0.1}, "tau"),
+    ({"eps_deg": 95}, "eps_deg"),
+])
+def test_bad_input_names_the_argument(kwargs, match):
+    D = plane_depth([0, 0, 1], 10.0)
+    args = dict(depth1=D, depth2=D, K1=K, K2=K, cam2_from_cam1=np.eye(4), normals1=None, normals2=None)
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=match):
+        pair_criteria(**args)
+
+
+@pytest.mark.slow
+def test_compiled_backend_matches_eager(monkeypatch):
+    """torch.compile path (used for large CPU batches) gives the same labels and criteria."""
+    scenes = [_random_scene(s) for s in (9, 10)]
+    D1, D2, T, N1, N2 = (torch.from_numpy(np.stack(x)).float() for x in zip(*scenes))
+    args = (D1, D2, torch.from_numpy(K), torch.from_numpy(K), T.double(), N1, N2)
+    monkeypatch.setenv("RUBIK_COVIS_BACKEND", "eager")
+    eager = pair_criteria(*args)
+    monkeypatch.setenv("RUBIK_COVIS_BACKEND", "compiled")
+    comp = pair_criteria(*args)
+    assert not cv._compile_failed
+    assert torch.equal(eager.labels1, comp.labels1) and torch.equal(eager.labels2, comp.labels2)
+    torch.testing.assert_close(eager.overlap_pct, comp.overlap_pct)
+    torch.testing.assert_close(eager.scale_ratio, comp.scale_ratio, rtol=1e-6, atol=0)
+    torch.testing.assert_close(eager.viewpoint_deg, comp.viewpoint_deg, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.cuda
+def test_cpu_and_cuda_agree():
+    scenes = [_random_scene(s) for s in (11, 12)]
+    D1, D2, T, N1, N2 = (torch.from_numpy(np.stack(x)) for x in zip(*scenes))
+    Kt = torch.from_numpy(K)
+    cpu = pair_criteria(D1, D2, Kt, Kt, T, N1, N2)
+    gpu = pair_criteria(*(x.cuda() for x in (D1, D2, Kt, Kt, T, N1, N2)))
+    assert gpu.labels1.device.type == "cuda" and gpu.scale_ratio.device.type == "cuda"
+    assert torch.equal(cpu.labels1, gpu.labels1.cpu()) and torch.equal(cpu.labels2, gpu.labels2.cpu())
+    torch.testing.assert_close(cpu.scale_ratio, gpu.scale_ratio.cpu())
+    torch.testing.assert_close(cpu.viewpoint_deg, gpu.viewpoint_deg.cpu())
+    torch.testing.assert_close(cpu.overlap_pct, gpu.overlap_pct.cpu())
