@@ -105,13 +105,17 @@ def compare(exact: dict, noisy: dict) -> dict:
     in_e, in_n = ~np.ma.getmaskarray(box_e), ~np.ma.getmaskarray(box_n)
     either = in_e | in_n
     same = in_e & in_n & (np.ma.getdata(box_e) == np.ma.getdata(box_n))
-    elig = in_e
+    elig = in_e  # criteria changes over the pairs that are in a box with exact depth
+
+    def med(x):  # a pair that loses every co-visible pixel has NaN criteria: left out of the median
+        return float(np.nanmedian(x[elig])) if elig.any() else float("nan")
+
     return {
         "covis_iou": float(np.nanmean(np.concatenate(ious))),
         "label_agree_pct": 100 * float(np.mean(np.concatenate(agree))),
-        "d_overlap_pts": float(np.median(np.abs(noisy["overlap"] - exact["overlap"])[elig])) if elig.any() else np.nan,
-        "d_scale_pct": float(np.nanmedian(100 * np.abs(noisy["scale"] / exact["scale"] - 1)[elig])) if elig.any() else np.nan,
-        "d_angle_deg": float(np.nanmedian(np.abs(noisy["angle"] - exact["angle"])[elig])) if elig.any() else np.nan,
+        "d_overlap_pts": med(np.abs(noisy["overlap"] - exact["overlap"])),
+        "d_scale_pct": med(100 * np.abs(noisy["scale"] / exact["scale"] - 1)),
+        "d_angle_deg": med(np.abs(noisy["angle"] - exact["angle"])),
         "box_agree_pct": 100 * float(same.sum() / max(either.sum(), 1)),
         "n_in_box": int(in_n.sum()),
     }
@@ -154,7 +158,8 @@ def main(argv=None) -> int:
     keep = exact["overlap"] > 0  # pairs that see each other at all
     pairs = [p for p, k in zip(pairs, keep) if k]
     exact = {k: v[keep] for k, v in exact.items()}
-    print(f"{len(pairs)} pairs with co-visible pixels, {int((~np.ma.getmaskarray(assign_box(assign_bins(exact['overlap'], exact['scale'], exact['angle'])))).sum())} in a paper box\n")
+    in_box = ~np.ma.getmaskarray(assign_box(assign_bins(exact["overlap"], exact["scale"], exact["angle"])))
+    print(f"{len(pairs)} pairs with co-visible pixels, {int(in_box.sum())} in a paper box\n")
     rows = []
     configs = [(f"level {lv:.0%}", lv, truth_noise_conf(lv, seed=args.seed) if lv else None) for lv in LEVELS]
     configs += [(name, None, {**c, "seed": args.seed}) for name, c in COMPONENTS.items()]

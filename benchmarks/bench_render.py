@@ -46,18 +46,20 @@ def main() -> None:
     for size in args.sizes.split(","):
         w, h = (int(x) for x in size.split("x"))
         Rd.render_camera(plan.world, synth.intrinsics(cams[0][0], w, h), cams[0][1], h, w, device=args.device)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for ch, T in cams:
             Rd.render_camera(plan.world, synth.intrinsics(ch, w, h), T, h, w, device=args.device)
         fast = (time.perf_counter() - t) / len(cams)
+        cpu = (time.process_time() - c) / len(cams)  # robust to other load on a shared machine
         t = time.perf_counter()
         for ch, T in cams[:2]:
             _naive(plan.world, synth.intrinsics(ch, w, h), T, h, w, args.device)
         naive = (time.perf_counter() - t) / 2
         n_test = len(plan.frames)
-        print(f"{w}x{h}: {1 / fast:6.2f} images/s ({fast * 1000:.0f} ms/image, {w * h / fast / 1e6:.2f} Mrays/s); "
+        print(f"{w}x{h}: {1 / fast:6.2f} images/s ({fast * 1000:.0f} ms/image wall, {cpu * 1000:.0f} ms CPU; "
+              f"{w * h / fast / 1e6:.2f} Mrays/s); "
               f"no broad phase {1 / naive:6.2f} images/s -> speed-up x{naive / fast:.1f}; "
-              f"TEST_PRESET-sized scene ({n_test} images) ~{n_test * fast:.0f} s")
+              f"TEST_PRESET-sized scene ({n_test} images) ~{n_test * fast:.0f} s wall, {n_test * cpu:.0f} CPU-s")
 
 
 

@@ -124,8 +124,8 @@ def resize_depth(depth: torch.Tensor, size: tuple[int, int], max_rel_jump: float
     a = (us - u0).to(d.dtype)  # (w,)
     b = (vs - v0).to(d.dtype)[:, None]  # (h, 1)
 
-    def tap(vi, ui):
-        return d[..., vi[:, None], ui[None, :]]
+    def tap(vi, ui):  # separable grid: two index_selects (advanced indexing is ~1000x slower here)
+        return d.index_select(-2, vi).index_select(-1, ui)
 
     d00, d01, d10, d11 = tap(v0, u0), tap(v0, u1), tap(v1, u0), tap(v1, u1)
     taps = torch.stack([d00, d01, d10, d11], 0)
@@ -823,6 +823,7 @@ def provider_key(provider: DepthProvider, resolution, format_version: str) -> st
 __all__ = [
     "EDGE_REL_JUMP", "PRESETS", "PROVIDERS", "ImageRequest", "DepthPrediction", "DepthProvider", "TruthProvider",
     "DepthAnythingProvider", "UniDepthProvider", "CompositeProvider", "make_provider", "provider_key",
-    "provider_names", "resize_depth", "robust_affine_fit", "align_to_reference", "smooth_field", "edge_band", "blur_depth_edges",
-    "complete_normals", "finish_predictions", "working_intrinsics", "truth_noise_conf", "build_tiny_depth_anything", "check_depth",
+    "provider_names", "resize_depth", "robust_affine_fit", "align_to_reference", "smooth_field", "edge_band",
+    "blur_depth_edges", "complete_normals", "finish_predictions", "working_intrinsics", "truth_noise_conf",
+    "build_tiny_depth_anything", "check_depth",
 ]

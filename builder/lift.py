@@ -230,6 +230,7 @@ def lift_scene(root: str | Path, scene: str, out_dir: str | Path, conf: LiftConf
     scene_dir.mkdir(parents=True, exist_ok=True)
     for stale in (STATS_FILE, POSES_FILE):  # never leave an old result beside a new attempt
         (scene_dir / stale).unlink(missing_ok=True)
+    shutil.rmtree(scene_dir / MODEL_DIR, ignore_errors=True)
     tree = NuScenesTree(root)
     channels = tuple(conf.channels) if conf.channels else tuple(CAMERA_CHANNELS)
     images = tree.camera_images(scene, channels=channels, keyframes_only=conf.keyframes_only)

@@ -103,7 +103,7 @@ def _ground(world: W.World, P: Tensor, fp: Tensor) -> Tensor:
     patches = _blobs(fbm(x, y, 13, 0.25, 4, fp), 0.2) * _edge_fade(0.8, fp)
     spots = _blobs(fbm(x, y, 15, 1.2, 3, fp), 0.35) * _edge_fade(0.25, fp)
     stains = _blobs(fbm(x, y, 16, 0.6, 3, fp), 0.3, 0.15) * _edge_fade(0.5, fp)
-    asphalt = (0.30 + 0.05 * n1 + 0.10 * n2 - 0.09 * patches + 0.12 * spots - 0.07 * stains)[:, None] \
+    asphalt = (0.30 + 0.05 * n1 + 0.16 * n2 - 0.10 * patches + 0.16 * spots - 0.08 * stains)[:, None] \
         * _rgb(1.0, 1.0, 1.02, P)
     # road markings (worn): centre dashes, parking-lane lines, crosswalks next to intersections
     wear = (0.75 + 0.25 * fbm(x, y, 14, 2.0, 3, fp)).clamp(0, 1)
@@ -126,7 +126,7 @@ def _ground(world: W.World, P: Tensor, fp: Tensor) -> Tensor:
     grout = ((torch.remainder(x, tile) < 0.035) | (torch.remainder(y, tile) < 0.035)).float() * _edge_fade(0.1, fp)
     d_curb = torch.minimum(dx, dy) - W.ROAD_HALF
     dirt = _blobs(fbm(x, y, 22, 0.7, 3, fp), 0.25) * _edge_fade(0.4, fp)
-    paving = (0.52 + 0.2 * tone * _edge_fade(tile, fp) + 0.08 * n1 + 0.08 * n2 - 0.15 * grout - 0.15 * dirt)
+    paving = (0.52 + 0.25 * tone * _edge_fade(tile, fp) + 0.08 * n1 + 0.14 * n2 - 0.2 * grout - 0.18 * dirt)
     paving = torch.where(d_curb < 0.25, 0.72 + 0.05 * n2, paving)
     side = paving[:, None] * _rgb(1.0, 0.97, 0.92, P)
     # lots between buildings: grass / gravel mix
@@ -179,7 +179,7 @@ def _facade(world: W.World, P: Tensor, N: Tensor, seed: Tensor, anchor: Tensor, 
     mortar = brick & ((torch.remainder(v, 0.075) < 0.012) |
                       (torch.remainder(u + 0.125 * (torch.floor(v / 0.075) % 2), 0.25) < 0.012))
     slab = (iv >= 1) & (torch.remainder(v - g0, floor_h) < 0.18)
-    wall = base * (0.8 + 0.3 * wall_n)[:, None]
+    wall = base * (0.8 + 0.45 * wall_n)[:, None]
     # dirt and weathering blobs at two scales, posters/graffiti near the ground
     grime = _blobs(fbm(u, v, 55 + s0 % 11, 0.6, 3, fp), 0.25) * _edge_fade(0.6, fp)
     flecks = _blobs(fbm(u, v, 56 + s0 % 5, 2.5, 2, fp), 0.4) * _edge_fade(0.2, fp)

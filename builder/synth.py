@@ -57,7 +57,7 @@ REF_SIZE = (1600, 900)
 BAD_WEATHER_EVERY = 3  # scene i with i % 3 == 2 is rainy or at night (exercises the weather filter)
 
 # A tiny CI world: one scene, 320×180, about 2 s at 12 Hz around the first turn.
-TEST_PRESET = {"scenes": 1, "seed": 0, "width": 320, "height": 180, "duration": 2.0}
+TEST_PRESET = {"scenes": 1, "seed": 0, "width": 320, "height": 180, "duration": 2.0, "workers": 2}
 
 
 # --------------------------------------------------------------------------- rig
@@ -140,6 +140,9 @@ def plan_scene(i: int, seed: int, duration: float, fps: int, keyframe_hz: float,
         raise ValueError(f"duration={duration} s at {v:.1f} m/s needs {travel:.0f} m but the route of scene {i} is "
                          f"{world.route.length:.0f} m long; use a shorter --duration")
     s_start = float(np.clip(world.route.corner_s[0] - 0.5 * travel, 0.0, world.route.length - travel))
+    # level the ground over the driven stretch (the rig spans ~2 m around the ego origin)
+    world = W.make_world(world_seed, weather=weather, level_between=(max(0.0, s_start - 2.0),
+                                                                      min(world.route.length, s_start + travel + 4.0)))
     t0 = 1534567890000000 + (seed * 97 + i) * 3_600_000_000  # µs; scenes one hour apart
     when = _dt.datetime.fromtimestamp(t0 / 1e6, tz=_dt.timezone.utc)
     logfile = f"n000-{when:%Y-%m-%d-%H-%M-%S}+0000"
@@ -300,16 +303,28 @@ def main(out_dir, scenes: int = 2, seed: int = 0, width: int = 400, height: int 
     skipped, so an interrupted run resumes; the tables are rewritten every time.
     `workers` > 1 renders images in that many processes (one torch thread each): the
     renderer runs many small tensor ops, so processes scale better than threads."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
     import torch
 
     if scenes < 1:
         raise ValueError(f"scenes={scenes}: need at least one scene")
     if width < 16 or height < 16:
         raise ValueError(f"image size {width}×{height} is too small (minimum 16×16)")
-    if threads:
-        torch.set_num_threads(int(threads))
+    # One thread by default: the renderer issues many small tensor ops, for which
+    # intra-op threads mostly wait on each other (10× slower on a busy machine).
+    previous_threads = torch.get_num_threads()
+    torch.set_num_threads(int(threads or 1))
+    try:
+        return _main(out_dir, scenes, seed, width, height, duration, fps, keyframe_hz, jpeg_quality, device,
+                     threads or 1, workers, progress)
+    finally:
+        torch.set_num_threads(previous_threads)
+
+
+def _main(out_dir, scenes, seed, width, height, duration, fps, keyframe_hz, jpeg_quality, device, threads,
+          workers, progress) -> Path:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
     root = Path(out_dir)
     root.mkdir(parents=True, exist_ok=True)
     key = _config_key(seed=seed, width=width, height=height, duration=duration, fps=fps,
@@ -376,7 +391,7 @@ def configure_cli(parser) -> None:
     parser.add_argument("--fps", type=int, default=12, help="camera frame rate (default 12, as nuScenes)")
     parser.add_argument("--keyframe-hz", type=float, default=2.0, help="keyframe (sample) rate (default 2)")
     parser.add_argument("--device", default=None, help="torch device for rendering (cpu, cuda)")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads per process (default: torch's)")
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads per process (default 1)")
     parser.add_argument("--workers", type=int, default=1, help="rendering processes (default 1)")
 
 

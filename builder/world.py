@@ -254,8 +254,13 @@ def _block_buildings(b: _Builder, rng, x0, x1, y0, y1, seed_base):
     return sid
 
 
-def make_world(seed: int, terrain_amplitude: float = 0.08, weather: str = "clear") -> World:
-    """A small street grid (4×4 blocks) with an S- or L-shaped route through it."""
+def make_world(seed: int, terrain_amplitude: float = 0.08, weather: str = "clear",
+               level_between: tuple[float, float] | None = None) -> World:
+    """A small street grid (4×4 blocks) with an S- or L-shaped route through it.
+
+    The terrain's least-squares plane over the route (or over the arc-length window
+    `level_between`, the part a scene actually drives) is removed, so that the driven
+    ground has zero mean height and zero net grade: z = 0 is its mean plane."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x52554249]))  # "RUBI"
     blocks_x = rng.uniform(48.0, 68.0, size=4)
     blocks_y = rng.uniform(48.0, 68.0, size=4)
@@ -286,7 +291,7 @@ def make_world(seed: int, terrain_amplitude: float = 0.08, weather: str = "clear
     corners.append(lanes[-1][1])
     route = make_route(np.array(corners), radius=float(rng.uniform(7.0, 10.0)))
 
-    s_samples = np.linspace(0, route.length, 400)
+    s_samples = np.linspace(*(level_between or (0.0, route.length)), 400)
     route_xy, _ = route.pose(s_samples)
     terrain = make_terrain(rng, route_xy, extent, amplitude=terrain_amplitude)
 

@@ -47,6 +47,11 @@ from .geometry import check_intrinsics, check_rigid, is_numpy, normals_from_dept
 OUTSIDE, OCCLUDED, COVISIBLE, INVALID = 0, 1, 2, 3
 LABEL_NAMES = {OUTSIDE: "outside FoV", OCCLUDED: "occluded", COVISIBLE: "co-visible", INVALID: "no valid depth"}
 
+# A point that projects within this many pixels of the image border counts as inside
+# (and is sampled on the border): it absorbs rounding, so that e.g. the identity pose
+# keeps the last row and column co-visible.
+BORDER_TOL_PX = 1e-3
+
 
 @dataclass(frozen=True)
 class PairCriteria:
@@ -78,7 +83,8 @@ def _check_depth(d, name: str) -> None:
         raise ValueError(f"{name}: images must be at least 2×2 pixels, got shape {tuple(d.shape)}")
 
 
-def _batch_matrix(M, name: str, B: int, batched: bool, size: int, dtype, device) -> torch.Tensor:
+def _batch_matrix(M, name: str, B: int, batched: bool, size: int, device) -> torch.Tensor:
+    """(size, size) or (B, size, size) -> float64 (B, size, size)."""
     m = to_torch(M, dtype=torch.float64, device=device)
     if m.dim() == 2:
         return m.expand(B, size, size)
@@ -113,15 +119,15 @@ def _prepare(depth1, depth2, K1, K2, cam2_from_cam1, normals1, normals2, tau, ep
     check_intrinsics(K1, "K1")
     check_intrinsics(K2, "K2")
     check_rigid(cam2_from_cam1, "cam2_from_cam1")
-    inp.K1 = _batch_matrix(K1, "K1", B, inp.batched, 3, inp.dtype, inp.device)
-    inp.K2 = _batch_matrix(K2, "K2", B, inp.batched, 3, inp.dtype, inp.device)
-    inp.T = _batch_matrix(cam2_from_cam1, "cam2_from_cam1", B, inp.batched, 4, inp.dtype, inp.device)
+    inp.K1 = _batch_matrix(K1, "K1", B, inp.batched, 3, inp.device)
+    inp.K2 = _batch_matrix(K2, "K2", B, inp.batched, 3, inp.device)
+    inp.T = _batch_matrix(cam2_from_cam1, "cam2_from_cam1", B, inp.batched, 4, inp.device)
     for name, K in (("K1", inp.K1), ("K2", inp.K2)):
         bottom = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64, device=inp.device)
         if (K[:, 2] - bottom).abs().amax() > 1e-9 or K[:, 1, 0].abs().amax() > 1e-9:
             raise ValueError(f"{name}: expected a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
-    inp.n1 = _prepare_normals(normals1, "normals1", inp.d1, inp, K1)
-    inp.n2 = _prepare_normals(normals2, "normals2", inp.d2, inp, K2)
+    inp.n1 = _prepare_normals(normals1, "normals1", inp.d1, inp)
+    inp.n2 = _prepare_normals(normals2, "normals2", inp.d2, inp)
     if not (isinstance(tau, (int, float)) and math.isfinite(tau) and tau > 0):
         raise ValueError(f"tau: expected a positive relative depth tolerance (SPEC: 0.05), got {tau!r}")
     if not (isinstance(eps_deg, (int, float)) and 0 <= eps_deg < 90):
@@ -131,7 +137,7 @@ def _prepare(depth1, depth2, K1, K2, cam2_from_cam1, normals1, normals2, tau, ep
     return inp
 
 
-def _prepare_normals(normals, name, depth, inp: _Inputs, K_orig):
+def _prepare_normals(normals, name, depth, inp: _Inputs):
     if normals is None:
         return None  # computed lazily from depth (see _normals)
     n = to_torch(normals, device=inp.device)
@@ -148,7 +154,6 @@ def _prepare_normals(normals, name, depth, inp: _Inputs, K_orig):
 
 
 # --------------------------------------------------------------------------- per-pixel kernel
-# Per-pair parameters of one direction src -> dst, packed as columns of a (B, 21) tensor.
 def _pinhole_inverse(K):
     """Closed-form inverse of (B, 3, 3) [[fx, s, cx], [0, fy, cy], [0, 0, 1]]."""
     fx, s, cx, fy, cy = K[:, 0, 0], K[:, 0, 1], K[:, 0, 2], K[:, 1, 1], K[:, 1, 2]
@@ -158,8 +163,9 @@ def _pinhole_inverse(K):
 
 
 def _direction_params(K_src, K_dst, R, t) -> torch.Tensor:
-    """float64 (B, 21): A = R K_src⁻¹ (9), t (3), fx, s, cx, fy, cy of K_dst (5),
-    c = (Rᵀ t).z (1), third row of R (3, for the normal test)."""
+    """Per-pair constants of one direction src -> dst (x_dst = R x_src + t), float64 (B, 21):
+    A = R K_src⁻¹ (9), t (3), fx, s, cx, fy, cy of K_dst (5), c = (Rᵀ t).z (1) and the
+    third row of R (3, for the normal test)."""
     A = R @ _pinhole_inverse(K_src)
     c = (R[:, :, 2] * t).sum(-1, keepdim=True)
     kd = torch.stack([K_dst[:, 0, 0], K_dst[:, 0, 1], K_dst[:, 0, 2], K_dst[:, 1, 1], K_dst[:, 1, 2]], -1)
@@ -180,7 +186,7 @@ def _hist_keys(x, nbins: int):
     with bin = nbins for a missing value. Non-decreasing in x within a row."""
     b = torch.clamp((x.view(torch.int32) >> _SHIFT) - _ONE_BITS, 0, nbins - 1)
     b = torch.where(torch.isnan(x), torch.full_like(b, nbins), b)
-    rows = torch.arange(x.shape[0], device=x.device, dtype=torch.int32)[:, None]
+    rows = torch.arange(x.shape[0], device=x.device, dtype=torch.int32).reshape((-1,) + (1,) * (x.dim() - 1))
     return b + rows * (nbins + 1)
 
 
@@ -188,20 +194,22 @@ def _valid(d):
     return (d > 0) & (d < float("inf"))  # False for NaN too
 
 
-def _direction_kernel(d_src, d_dst, n_src, P, W_src: int, W_dst: int, H_dst: int, tau: float, sin_eps: float):
-    """One direction of SPEC §2 for a batch, on flattened maps; pure pointwise with
-    same-shape outputs, so that `torch.compile` turns it into a single loop.
+def _direction_kernel(d_src, d_dst, n_src, P, tau: float, sin_eps: float):
+    """One direction of SPEC §2 for a batch of pairs: pure pointwise over the source
+    pixels with same-shape outputs, so that `torch.compile` makes it a single loop
+    (pixel coordinates come from the loop indices, taps are indirect loads).
 
-    d_src (B, Ns), d_dst (B, Nd): depth maps as given (invalid = <= 0, NaN, inf);
-    n_src (B, Ns, 3) or None; P (B, 21) from `_direction_params` (compute dtype).
-    Returns (B, Ns): labels (uint8); off the co-visible pixels NaN, else the scale
+    d_src (B, Hs, Ws), d_dst (B, Hd, Wd): depth maps as given (invalid = <= 0, NaN, inf);
+    n_src (B, Hs, Ws, 3) or None; P (B, 21) from `_direction_params` (compute dtype).
+    Returns (B, Hs, Ws): labels (uint8); off the co-visible pixels NaN, else the scale
     ratio r = max(d1/d2, d2/d1) and the angle (°) between the two lines of sight;
     and the histogram keys of both (`_hist_keys`)."""
-    Ns = d_src.shape[1]
-    idx = torch.arange(Ns, device=d_src.device)
-    u = (idx % W_src).to(d_src.dtype)
-    v = (idx // W_src).to(d_src.dtype)
-    p = P[:, :, None]  # (B, 21, 1): broadcasts over pixels
+    B, Hs, Ws = d_src.shape
+    H_dst, W_dst = d_dst.shape[1], d_dst.shape[2]
+    dev = d_src.device
+    u = torch.arange(Ws, device=dev).to(d_src.dtype)[None, None, :]
+    v = torch.arange(Hs, device=dev).to(d_src.dtype)[None, :, None]
+    p = P[:, :, None, None]  # (B, 21, 1, 1): broadcasts over pixels
     valid = _valid(d_src)
     d = torch.where(valid, d_src, torch.ones_like(d_src))  # keeps the arithmetic finite on invalid pixels
     x = d * (p[:, 0] * u + p[:, 1] * v + p[:, 2]) + p[:, 9]
@@ -210,19 +218,19 @@ def _direction_kernel(d_src, d_dst, n_src, P, W_src: int, W_dst: int, H_dst: int
     iz = 1.0 / z
     u2 = (p[:, 12] * x + p[:, 13] * y) * iz + p[:, 14]
     v2 = p[:, 15] * y * iz + p[:, 16]
-    inside = valid & (z > 0) & (u2 >= 0) & (u2 <= W_dst - 1) & (v2 >= 0) & (v2 <= H_dst - 1)
-    uc = torch.where(inside, u2, torch.zeros_like(u2))
-    vc = torch.where(inside, v2, torch.zeros_like(v2))
+    e = BORDER_TOL_PX
+    inside = valid & (z > 0) & (u2 >= -e) & (u2 <= W_dst - 1 + e) & (v2 >= -e) & (v2 <= H_dst - 1 + e)
+    uc = torch.where(inside, u2, torch.zeros_like(u2)).clamp(0, W_dst - 1)
+    vc = torch.where(inside, v2, torch.zeros_like(v2)).clamp(0, H_dst - 1)
     # taps (u0, v0), (u0+1, v0), ...; clamped so that a sample on the last row/column stays inside
     u0 = torch.clamp(torch.floor(uc), max=W_dst - 2)
     v0 = torch.clamp(torch.floor(vc), max=H_dst - 2)
     fu = uc - u0
     fv = vc - v0
-    i00 = (v0 * W_dst + u0).long()
-    g00 = torch.gather(d_dst, 1, i00)
-    g01 = torch.gather(d_dst, 1, i00 + 1)
-    g10 = torch.gather(d_dst, 1, i00 + W_dst)
-    g11 = torch.gather(d_dst, 1, i00 + (W_dst + 1))
+    b = torch.arange(B, device=dev)[:, None, None]
+    iu, iv = u0.long(), v0.long()
+    g00, g01 = d_dst[b, iv, iu], d_dst[b, iv, iu + 1]
+    g10, g11 = d_dst[b, iv + 1, iu], d_dst[b, iv + 1, iu + 1]
     taps = _valid(g00) & _valid(g01) & _valid(g10) & _valid(g11)
     d2s = (1 - fv) * ((1 - fu) * g00 + fu * g01) + fv * ((1 - fu) * g10 + fu * g11)
     c = p[:, 17]
@@ -280,7 +288,7 @@ def _run(fn, *args):
 
 # --------------------------------------------------------------------------- exact median
 def _nanmedian_rows(parts, nbins: int) -> torch.Tensor:
-    """Exact median per row of the non-NaN values of several (B, M_i) arrays taken
+    """Exact median per row of the non-NaN values of several (B, ...) arrays taken
     together (mean of the two middle values for an even count, as numpy.median);
     NaN for an empty row. Returns (B,) float64.
 
@@ -310,7 +318,7 @@ def _nanmedian_rows(parts, nbins: int) -> torch.Tensor:
         sel = (keys >= lo) & (keys <= hi)
         idx = sel.reshape(-1).nonzero()[:, 0]
         vals.append(x.reshape(-1)[idx])
-        rows.append(idx // x.shape[1])
+        rows.append(idx // x[0].numel())
     vals, row = torch.cat(vals), torch.cat(rows)
     if vals.numel() == 0:
         return torch.full((B,), float("nan"), dtype=torch.float64, device=device)
@@ -344,13 +352,11 @@ def _maps(inp: _Inputs):
     Rt = R.transpose(1, 2)
     P12 = _direction_params(inp.K1, inp.K2, R, t).to(inp.dtype)
     P21 = _direction_params(inp.K2, inp.K1, Rt, -(Rt @ t[..., None])[..., 0]).to(inp.dtype)
-    n1 = _normals(inp, 1).reshape(B, -1, 3)
-    n2 = _normals(inp, 2).reshape(B, -1, 3)
+    n1, n2 = _normals(inp, 1), _normals(inp, 2)
     compiled = _use_compiled(inp.device, B * (H1 * W1 + H2 * W2))
     kernel = (lambda *a: _run(_direction_kernel, *a)) if compiled else _direction_kernel
-    d1, d2 = inp.d1.reshape(B, -1), inp.d2.reshape(B, -1)
-    out1 = kernel(d1, d2, n1, P12, W1, W2, H2, inp.tau, inp.sin_eps)
-    out2 = kernel(d2, d1, n2, P21, W2, W1, H1, inp.tau, inp.sin_eps)
+    out1 = kernel(inp.d1, inp.d2, n1, P12, inp.tau, inp.sin_eps)
+    out2 = kernel(inp.d2, inp.d1, n2, P21, inp.tau, inp.sin_eps)
     return out1, out2, compiled
 
 
@@ -383,7 +389,7 @@ def pair_criteria(depth1, depth2, K1, K2, cam2_from_cam1, normals1=None, normals
     (l1, r1, a1, kr1, ka1), (l2, r2, a2, kr2, ka2), _ = _maps(inp)
     B, H1, W1 = inp.d1.shape
     _, H2, W2 = inp.d2.shape
-    n_cov = (l1 == COVISIBLE).sum(1) + (l2 == COVISIBLE).sum(1)
+    n_cov = (l1 == COVISIBLE).sum((1, 2)) + (l2 == COVISIBLE).sum((1, 2))
     overlap = n_cov.double() * (100.0 / (H1 * W1 + H2 * W2))
     scale = _nanmedian_rows([(r1, kr1), (r2, kr2)], _NB_RATIO)  # over C12 ∪ C21
     angle = _nanmedian_rows([(a1, ka1), (a2, ka2)], _NB_ANGLE)
@@ -424,8 +430,9 @@ def reference_pair_criteria(depth1, depth2, K1, K2, cam2_from_cam1, normals1, no
         with np.errstate(divide="ignore", invalid="ignore"):
             pj = Xj @ Kj.T
             uj, vj = pj[..., 0] / pj[..., 2], pj[..., 1] / pj[..., 2]
-        inside = valid_i & (Xj[..., 2] > 0) & (uj >= 0) & (uj <= Wj - 1) & (vj >= 0) & (vj <= Hj - 1)
-        uc, vc = np.where(inside, uj, 0), np.where(inside, vj, 0)
+        e = BORDER_TOL_PX
+        inside = valid_i & (Xj[..., 2] > 0) & (uj >= -e) & (uj <= Wj - 1 + e) & (vj >= -e) & (vj <= Hj - 1 + e)
+        uc, vc = np.clip(np.where(inside, uj, 0), 0, Wj - 1), np.clip(np.where(inside, vj, 0), 0, Hj - 1)
         u0 = np.minimum(np.floor(uc), Wj - 2).astype(int)
         v0 = np.minimum(np.floor(vc), Hj - 2).astype(int)
         fu, fv = uc - u0, vc - v0

@@ -81,8 +81,8 @@ def test_fronto_parallel_plane_sideways_motion():
     scale, angle = closed_form_criteria([X1a, X1b], np.array([b, 0, 0]))
     assert crit.scale_ratio == pytest.approx(scale, rel=1e-9)
     assert crit.viewpoint_deg == pytest.approx(angle, rel=1e-9)
-    # the pair is symmetric, so the median ray is the centre one: angle ≈ 2 atan(b / 2Z)
-    assert crit.viewpoint_deg == pytest.approx(math.degrees(2 * math.atan(b / 2 / Z)), rel=0.02)
+    # the largest angle is seen at the point midway between the cameras: 2 atan(b / 2Z)
+    assert 0.8 * math.degrees(2 * math.atan(b / 2 / Z)) < crit.viewpoint_deg < math.degrees(2 * math.atan(b / 2 / Z))
 
 
 def test_pure_rotation_scale_one_angle_zero():
@@ -92,8 +92,11 @@ def test_pure_rotation_scale_one_angle_zero():
     assert crit.scale_ratio == pytest.approx(1.0, abs=1e-12)
     assert crit.viewpoint_deg == pytest.approx(0.0, abs=1e-5)
     assert crit.overlap_pct > 40
-    # a rotation by 12° about y shifts columns by ≈ f tan(12°) ≈ 10.6 px
-    assert (crit.labels1[:, -5:] == OUTSIDE).all() and (crit.labels1[:, :40] == COVISIBLE).all()
+    # under a pure rotation pixels move by the homography K R K⁻¹, whatever the depth
+    p2 = rays() @ (K @ T[:3, :3]).T
+    u2, v2 = p2[..., 0] / p2[..., 2], p2[..., 1] / p2[..., 2]
+    seen = (u2 >= 0) & (u2 <= W - 1) & (v2 >= 0) & (v2 <= H - 1)
+    assert (crit.labels1 == np.where(seen, COVISIBLE, OUTSIDE)).all()
 
 
 def test_forward_motion_towards_wall():
@@ -113,7 +116,8 @@ def test_forward_motion_towards_wall():
     scale, angle = closed_form_criteria([X1a, X1b], np.array([0, 0, fwd]))
     assert crit.scale_ratio == pytest.approx(scale, rel=1e-9)
     assert crit.viewpoint_deg == pytest.approx(angle, rel=1e-9)
-    assert crit.scale_ratio == pytest.approx(mag, rel=0.02)  # ratio of the distances to the wall
+    # the ratio of the distances to the wall, Z / (Z - fwd), on the optical axis; less off-axis
+    assert 0.95 * mag < crit.scale_ratio < mag
 
 
 def _box_scene(c2x):
@@ -130,7 +134,7 @@ def _box_scene(c2x):
 
 
 def test_occluding_box_labels():
-    c2x = 1.0
+    c2x = 1.05  # shifts of 5.25 px (background) and 10.5 px (patch): no pixel lands on a border
     T = pose_from_centre(np.eye(3), [c2x, 0, 0])
     D1, D2, N, patch1, patch2 = _box_scene(c2x)
     lab1, lab2 = covisibility_maps(D1, D2, K, K, T, N, N)
@@ -150,23 +154,24 @@ def test_occluding_box_labels():
     assert (lab1[expect_occluded] == OCCLUDED).all()
     assert (lab1[expect_covisible] == COVISIBLE).all()
     assert (lab1[~inside] == OUTSIDE).all()
-    # the occluded region is the background strip just right of the patch, as seen in image 1
-    rows = np.where(expect_occluded.any(1))[0]
-    assert set(np.unique(lab1[rows][:, :][expect_occluded[rows]])) == {OCCLUDED}
+    # only patch rows are occluded: the background left of the patch (camera 2 is to the right),
+    # and the patch's right edge column, whose bilinear sample in image 2 straddles the silhouette
+    occ_v, occ_u = np.nonzero(lab1 == OCCLUDED)
+    pv, pu = np.nonzero(patch1)
+    assert pv.min() <= occ_v.min() and occ_v.max() <= pv.max()
+    assert set(occ_u[occ_u >= pu.min()]) <= {pu.max()}
     assert OCCLUDED in lab2  # and symmetrically behind the patch seen from camera 1
 
 
 def test_back_facing_plane_fails_the_normal_test():
     # camera 2 looks back at the plane Z = 10 from behind it (Z = 20): depths agree, normals do not
     T = pose_from_centre(np.diag([-1.0, 1.0, -1.0]), [0, 0, 20])
-    D1, D2, N1, N2 = plane_pair([0, 0, 1], 10.0, T)
-    N2 = -N2  # camera 2 sees the back face: its surface normal faces camera 2 ...
-    N1_seen_by_2 = N1  # ... but image-1 normals face camera 1, i.e. away from camera 2
-    crit = pair_criteria(D1, D2, K, K, T, N1_seen_by_2, N2)
+    D1, D2, N1, N2 = plane_pair([0, 0, 1], 10.0, T)  # each normal faces its own camera, so away from the other
+    crit = pair_criteria(D1, D2, K, K, T, N1, N2)
     assert (crit.labels1 == OCCLUDED).all() and (crit.labels2 == OCCLUDED).all()
     assert crit.overlap_pct == 0.0 and math.isnan(crit.scale_ratio) and math.isnan(crit.viewpoint_deg)
-    # without the normal test (eps = -inf is not allowed; use normals that face both cameras) it is co-visible
-    sideways = np.broadcast_to([1.0, 0.0, 0.0], N1.shape)
+    # with normals seen edge-on by both cameras the same depths are co-visible
+    sideways = np.broadcast_to([1.0, 0.0, 0.0], N1.shape).copy()
     lab1, _ = covisibility_maps(D1, D2, K, K, T, sideways, sideways)
     assert (lab1 == COVISIBLE).all()
     # normals computed from depth (not given) face their own camera and fail the same way
@@ -180,7 +185,7 @@ def test_grazing_normal_threshold():
     D1, D2, N1, N2 = plane_pair([0, 0, 1], 10.0, T)
     for deg, expected in ((4.0, COVISIBLE), (6.0, OCCLUDED)):
         a = math.radians(deg)
-        n = np.broadcast_to([math.cos(a), 0.0, math.sin(a)], N1.shape)
+        n = np.broadcast_to([math.cos(a), 0.0, math.sin(a)], N1.shape).copy()
         lab1, _ = covisibility_maps(D1, D2, K, K, T, n, N2)
         assert (lab1[:, 20:] == expected).all(), deg
 

@@ -165,7 +165,9 @@ def _oracle_side(labels, dmap, K_src, size_src, T, K_dst, size_dst, n, rng):
     pick = rng.choice(len(d), size=min(n, len(d)), replace=False)
     uv_d, d = uv_d[pick], d[pick]
     X = np.asarray(backproject(d, dmap.K, uv=uv_d))          # depth-pixel centres: exact 3-D points
-    k_src = np.asarray(scale_pixels(uv_d, size_src[0] / wd, size_src[1] / hd))  # same rays at original res
+    # projecting with the original K (rather than rescaling uv_d) keeps the matches exact for K1/K2,
+    # which is what the pose solver is given
+    k_src = np.asarray(project(X, K_src)[0])
     k_dst, z = project(np.asarray(transform_points(T, X)), K_dst)
     k_dst = np.asarray(k_dst)
     ok = (np.asarray(z) > 0) & (k_dst[:, 0] >= 0) & (k_dst[:, 0] <= size_dst[0] - 1) \
