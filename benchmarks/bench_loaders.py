@@ -4,11 +4,12 @@
     python benchmarks/bench_loaders.py --release R --images ROOT        # an existing release
     python benchmarks/bench_loaders.py --rows 100000 --skip-loader      # filter latency only
 
-1. Throughput. Baseline: for the same pairs, decode both JPEGs with OpenCV and turn
-   them into the same float [3, H, W] tensors, in a plain loop. Measured: the same
-   images through `RubikPairs` (+ intrinsics, pose, criteria, and optionally the label
-   maps) and `DataLoader(batch_size=8)` with collation. Overhead = 1 - loader/baseline
-   pairs/s in the same process (num_workers=0); target < 10 %. Worker runs show scaling.
+1. Throughput. Baseline A: for the same pairs, decode both JPEGs with OpenCV and turn
+   them into the same [3, H, W] tensors in a plain loop. Baseline B: A plus stacking
+   them into batches (what any batched pipeline pays). Measured: the same images
+   through `RubikPairs` (+ intrinsics, pose, criteria, optionally the label maps) and
+   `DataLoader(batch_size=8)`. Overhead = 1 - loader/baseline pairs/s in one process
+   (num_workers=0); target < 10 %. float32 and uint8 images; worker runs show scaling.
 2. Filter latency on a synthetic release of `--rows` pairs in the release layout
    (shards of 5000 rows, row groups of 256, zstd, pairs sorted by box as the builder
    writes them; the label-map PNG columns are random bytes of `--blob-bytes`, which is
@@ -47,43 +48,52 @@ def _world_release(tmp: Path) -> tuple[Path, Path]:
     return rel, root
 
 
-def bench_throughput(release: Path, images: Path, n_pairs: int, workers: list[int]) -> None:
+def bench_throughput(release: Path, images: Path, n_pairs: int, workers: list[int], batch_size: int = 8) -> None:
     import cv2
     import torch
 
-    from rubik_dataset.loaders.torch_dataset import RubikPairs
+    from rubik_dataset.loaders.torch_dataset import RubikPairs, to_tensor
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     ds_plain = RubikPairs(release, images, with_masks=False)
-    ds_masks = RubikPairs(release, images, with_masks=True)
     n = min(n_pairs, len(ds_plain))
     idx = [i % len(ds_plain) for i in range(n)]
     names = [(str(ds_plain.names1[i]), str(ds_plain.names2[i])) for i in idx]
     w, h = (int(v) for v in ds_plain.sizes1[0])
 
-    def direct():
+    def direct(dtype, stack: bool):
+        batch = []
         for a, b in names:
-            for name in (a, b):
-                img = cv2.cvtColor(cv2.imread(str(images / name), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-                torch.from_numpy(img).permute(2, 0, 1).float().div_(255.0)
+            batch.append([to_tensor(cv2.cvtColor(cv2.imread(str(images / nm), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB),
+                                    dtype) for nm in (a, b)])
+            if stack and len(batch) == batch_size:
+                torch.stack([x[0] for x in batch]), torch.stack([x[1] for x in batch])
+                batch = []
 
     def through(ds, nw):
         sub = torch.utils.data.Subset(ds, idx)
-        for _ in torch.utils.data.DataLoader(sub, batch_size=8, num_workers=nw, persistent_workers=False):
+        for _ in torch.utils.data.DataLoader(sub, batch_size=batch_size, num_workers=nw):
             pass
 
-    direct()  # warm the page cache
-    t_direct = _timeit(direct)
-    print(f"[throughput] {n} pairs of {w}×{h} images, {len(ds_plain)} pairs in the release")
-    print(f"  direct decode loop (baseline)        {n / t_direct:8.1f} pairs/s")
-    for label, ds in (("RubikPairs, no masks", ds_plain), ("RubikPairs + label maps", ds_masks)):
-        t = _timeit(lambda: through(ds, 0))
-        print(f"  {label:<24} workers=0  {n / t:8.1f} pairs/s   ratio {t_direct / t:5.3f}   "
-              f"overhead {100 * (1 - t_direct / t):5.1f} %  (target < 10 %)")
-    for nw in workers:
-        t = _timeit(lambda: through(ds_masks, nw), repeat=2)  # includes worker start-up
-        print(f"  RubikPairs + label maps  workers={nw}  {n / t:8.1f} pairs/s   ratio {t_direct / t:5.3f}")
+    direct(torch.float32, False)  # warm the page cache
+    print(f"[throughput] {n} pairs of {w}×{h} JPEGs ({len(ds_plain)} pairs in the release), batch {batch_size}, "
+          "1 thread")
+    for dtype in (torch.float32, torch.uint8):
+        t_a = _timeit(lambda: direct(dtype, False))
+        t_b = _timeit(lambda: direct(dtype, True))
+        tag = str(dtype).replace("torch.", "")
+        print(f"  {tag}: baseline A, decode + tensor loop             {n / t_a:7.1f} pairs/s")
+        print(f"  {tag}: baseline B, A + stacking into batches        {n / t_b:7.1f} pairs/s")
+        for label, masks in (("RubikPairs+DataLoader, no masks", False), ("RubikPairs+DataLoader, masks", True)):
+            ds = RubikPairs(release, images, with_masks=masks, image_dtype=dtype)
+            t = _timeit(lambda: through(ds, 0))
+            print(f"  {tag}: {label:<32} w=0 {n / t:7.1f} pairs/s   vs A: overhead {100 * (1 - t_a / t):5.1f} %   "
+                  f"vs B: overhead {100 * (1 - t_b / t):5.1f} %  (target < 10 %)")
+        for nw in workers:
+            ds = RubikPairs(release, images, with_masks=True, image_dtype=dtype)
+            t = _timeit(lambda: through(ds, nw), repeat=2)  # includes worker start-up
+            print(f"  {tag}: RubikPairs+DataLoader, masks    w={nw} {n / t:7.1f} pairs/s   ({t_b / t:4.2f}× baseline B)")
 
 
 # --------------------------------------------------------------------------- 2. filter latency
@@ -202,6 +212,7 @@ def main(argv=None) -> int:
     p.add_argument("--images", type=Path, help="its image root")
     p.add_argument("--pairs", type=int, default=96, help="pairs per throughput run")
     p.add_argument("--workers", type=int, nargs="*", default=[2])
+    p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--rows", type=int, default=100_000, help="rows of the synthetic filter benchmark")
     p.add_argument("--blob-bytes", type=int, default=1500, help="bytes per label-map cell in the synthetic table")
     p.add_argument("--no-hf", action="store_true", help="skip the datasets.load_dataset baseline")
@@ -218,7 +229,7 @@ def main(argv=None) -> int:
                 release, images = args.release, args.images
                 if images is None:
                     p.error("--images is required with --release")
-            bench_throughput(release, images, args.pairs, args.workers)
+            bench_throughput(release, images, args.pairs, args.workers, args.batch_size)
         if not args.skip_filters:
             bench_filters(tmp, args.rows, args.blob_bytes, not args.no_hf)
     finally:

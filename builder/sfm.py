@@ -58,6 +58,12 @@ class SfmOptions:
     init_min_num_inliers: int = 50  # COLMAP: 100
     abs_pose_min_num_inliers: int = 15  # COLMAP: 30; few features on small images
     min_model_size: int = 10
+    # nuScenes camera centres as position priors in bundle adjustment (robust loss): they tie the
+    # per-channel chains together, which weak cross-channel overlap alone does not; the Sim(3)
+    # stage still finds the images whose prior is wrong
+    position_priors: bool = True
+    prior_sigma_xy_m: float = 0.1
+    prior_sigma_z_m: float = 0.5  # planar heights are the mount heights, not measurements
     num_threads: int = 2
     device: str = "auto"  # "auto" (CUDA when pycolmap has it), "cpu", "cuda"
     seed: int = 0
@@ -204,6 +210,8 @@ def reconstruct(image_root: str | Path, images: Sequence[SfmImage], work_dir: st
                                       camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                                       extraction_options=ext, device=device)
         _check_database(db_path, images)
+        if opts.position_priors:
+            _write_position_priors(db_path, images, opts)
         timings["extract"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
@@ -232,6 +240,8 @@ def reconstruct(image_root: str | Path, images: Sequence[SfmImage], work_dir: st
         mapping.mapper.init_min_tri_angle = opts.init_min_tri_angle_deg
         mapping.mapper.init_min_num_inliers = opts.init_min_num_inliers
         mapping.mapper.abs_pose_min_num_inliers = opts.abs_pose_min_num_inliers
+        mapping.use_prior_position = opts.position_priors
+        mapping.use_robust_loss_on_prior_position = True
         mapping.mapper.init_max_error = opts.max_error_px
         mapping.mapper.filter_max_reproj_error = opts.max_error_px
         mapping.mapper.abs_pose_max_error = 3 * opts.max_error_px
@@ -275,6 +285,22 @@ def _check_database(db_path: Path, images: Sequence[SfmImage]) -> None:
             if cam.model_name != "PINHOLE" or not np.allclose(cam.params, want):
                 raise RubikError(f"{im.filename}: COLMAP camera {cam.model_name} {list(cam.params)} "
                                  f"instead of the fixed PINHOLE {list(want)}")
+    finally:
+        db.close()
+
+
+def _write_position_priors(db_path: Path, images: Sequence[SfmImage], opts: SfmOptions) -> None:
+    """One Cartesian position prior per image: its planar nuScenes camera centre."""
+    import pycolmap
+
+    cov = np.diag([opts.prior_sigma_xy_m ** 2, opts.prior_sigma_xy_m ** 2, opts.prior_sigma_z_m ** 2])
+    centres = {im.filename: camera_center(np.asarray(im.cam_from_world, np.float64)) for im in images}
+    db = pycolmap.Database.open(db_path)
+    try:
+        for image in db.read_all_images():
+            db.write_pose_prior(pycolmap.PosePrior(
+                corr_data_id=image.data_id, position=centres[image.name], position_covariance=cov,
+                coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN))
     finally:
         db.close()
 

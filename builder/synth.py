@@ -140,9 +140,10 @@ def plan_scene(i: int, seed: int, duration: float, fps: int, keyframe_hz: float,
         raise ValueError(f"duration={duration} s at {v:.1f} m/s needs {travel:.0f} m but the route of scene {i} is "
                          f"{world.route.length:.0f} m long; use a shorter --duration")
     s_start = float(np.clip(world.route.corner_s[0] - 0.5 * travel, 0.0, world.route.length - travel))
-    # level the ground over the driven stretch (the rig spans ~2 m around the ego origin)
-    world = W.make_world(world_seed, weather=weather, level_between=(max(0.0, s_start - 2.0),
-                                                                      min(world.route.length, s_start + travel + 4.0)))
+    # Level the ground under the frames this scene drives: zero mean ego height and zero
+    # mean pitch/roll, so that the planar ego poses are unbiased over the scene.
+    s_all = s_start + v * (np.arange(n_frames) / fps)
+    world = W.make_world(world_seed, weather=weather, level_poses=world.route.pose(s_all))
     t0 = 1534567890000000 + (seed * 97 + i) * 3_600_000_000  # µs; scenes one hour apart
     when = _dt.datetime.fromtimestamp(t0 / 1e6, tz=_dt.timezone.utc)
     logfile = f"n000-{when:%Y-%m-%d-%H-%M-%S}+0000"

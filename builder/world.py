@@ -86,11 +86,39 @@ def make_terrain(rng: np.random.Generator, route_xy: np.ndarray, extent: tuple[f
     h = t.height(route_xy[:, 0], route_xy[:, 1])
     A = np.stack([np.ones(len(h)), route_xy[:, 0], route_xy[:, 1]], -1)
     t.plane = np.linalg.lstsq(A, h, rcond=None)[0]
+    _set_bounds(t, extent)
+    return t
+
+
+def _set_bounds(t: Terrain, extent: tuple[float, float]) -> None:
     corners = np.array([[0, 0], [extent[0], 0], [0, extent[1]], [extent[0], extent[1]]], float)
     plane_max = np.abs(t.plane[0] + corners @ t.plane[1:]).max()
-    t.hi = float(amp.sum() + plane_max + 1e-3)
+    t.hi = float(t.amp.sum() + plane_max + 1e-3)
     t.lo = -t.hi
-    return t
+
+
+def _wheel_heights(terrain: Terrain, xy: np.ndarray, yaw: np.ndarray):
+    f = np.stack([np.cos(yaw), np.sin(yaw)], -1)
+    l = np.stack([-np.sin(yaw), np.cos(yaw)], -1)
+    wheels = [(0.0, 1), (0.0, -1), (WHEELBASE, 1), (WHEELBASE, -1)]
+    return np.stack([terrain.height(*(xy + a * f + s * TRACK / 2 * l).T) for a, s in wheels], -1), f, l
+
+
+def level_terrain(terrain: Terrain, xy: np.ndarray, yaw: np.ndarray, extent: tuple[float, float]) -> None:
+    """Adjust the terrain's plane so that a car at these planar poses has zero mean height
+    and zero mean ground slope under it (the slope seen by the wheels is linear in the
+    plane, so one correction is exact), i.e. the driven ground's mean plane is z = 0 and
+    the body's mean pitch/roll vanish."""
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    yaw = np.asarray(yaw, float).reshape(-1)
+    h, f, l = _wheel_heights(terrain, xy, yaw)
+    dz_front = (h[:, 2] + h[:, 3] - h[:, 0] - h[:, 1]) / 2 / WHEELBASE
+    dz_left = (h[:, 0] + h[:, 2] - h[:, 1] - h[:, 3]) / 2 / TRACK
+    grad = (dz_front[:, None] * f + dz_left[:, None] * l).mean(0)  # mean world gradient under the car
+    terrain.plane = terrain.plane + np.array([0.0, grad[0], grad[1]])
+    h, _, _ = _wheel_heights(terrain, xy, yaw)
+    terrain.plane = terrain.plane + np.array([h.mean(), 0.0, 0.0])
+    _set_bounds(terrain, extent)
 
 
 # --------------------------------------------------------------------------- route
@@ -255,12 +283,13 @@ def _block_buildings(b: _Builder, rng, x0, x1, y0, y1, seed_base):
 
 
 def make_world(seed: int, terrain_amplitude: float = 0.08, weather: str = "clear",
-               level_between: tuple[float, float] | None = None) -> World:
+               level_poses: tuple[np.ndarray, np.ndarray] | None = None) -> World:
     """A small street grid (4×4 blocks) with an S- or L-shaped route through it.
 
-    The terrain's least-squares plane over the route (or over the arc-length window
-    `level_between`, the part a scene actually drives) is removed, so that the driven
-    ground has zero mean height and zero net grade: z = 0 is its mean plane."""
+    The terrain's least-squares plane along the route is removed (zero mean height and
+    grade). With `level_poses` = (xy (N,2), yaw (N,)), the planar ego poses a scene
+    actually drives, the plane is instead set so that the car has zero mean height
+    and zero mean pitch/roll over them (`level_terrain`)."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x52554249]))  # "RUBI"
     blocks_x = rng.uniform(48.0, 68.0, size=4)
     blocks_y = rng.uniform(48.0, 68.0, size=4)
@@ -291,9 +320,11 @@ def make_world(seed: int, terrain_amplitude: float = 0.08, weather: str = "clear
     corners.append(lanes[-1][1])
     route = make_route(np.array(corners), radius=float(rng.uniform(7.0, 10.0)))
 
-    s_samples = np.linspace(*(level_between or (0.0, route.length)), 400)
+    s_samples = np.linspace(0.0, route.length, 400)
     route_xy, _ = route.pose(s_samples)
     terrain = make_terrain(rng, route_xy, extent, amplitude=terrain_amplitude)
+    if level_poses is not None:
+        level_terrain(terrain, level_poses[0], level_poses[1], extent)
 
     b = _Builder()
     sid = 1000
@@ -364,10 +395,7 @@ def ego_on_terrain(terrain: Terrain, xy: np.ndarray, yaw: np.ndarray) -> np.ndar
     nuScenes pose (z = 0, yaw only) by exactly a height offset and a pitch/roll."""
     xy = np.asarray(xy, float).reshape(-1, 2)
     yaw = np.asarray(yaw, float).reshape(-1)
-    f = np.stack([np.cos(yaw), np.sin(yaw)], -1)
-    l = np.stack([-np.sin(yaw), np.cos(yaw)], -1)
-    wheels = [(0.0, 1), (0.0, -1), (WHEELBASE, 1), (WHEELBASE, -1)]
-    h = np.stack([terrain.height(*(xy + a * f + s * TRACK / 2 * l).T) for a, s in wheels], -1)  # (N, 4)
+    h, f, l = _wheel_heights(terrain, xy, yaw)  # (N, 4)
     z = h.mean(-1)
     dz_front = (h[:, 2] + h[:, 3] - h[:, 0] - h[:, 1]) / 2
     dz_left = (h[:, 0] + h[:, 2] - h[:, 1] - h[:, 3]) / 2

@@ -15,7 +15,7 @@ pickling the dataset only carries the file path. Images and PNGs are decoded per
 item, in the worker.
 
 Each item is a dict:
-    image1, image2      float32 [3, H, W] RGB in [0, 1] (resized if `resize`)
+    image1, image2      float32 [3, H, W] RGB in [0, 1] (resized if `resize`; `image_dtype`)
     K1, K2              float64 [3, 3], adjusted to the returned image size (SPEC §1)
     cam2_from_cam1      float64 [4, 4], x2 = R x1 + t in metres
     covis1, covis2      uint8 [H, W] label maps (SPEC §2), nearest-resampled to the image size
@@ -112,6 +112,13 @@ def read_image(root: Path, name: str, size: tuple[int, int] | None = None,
     return img
 
 
+def to_tensor(img: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """H×W×3 uint8 -> contiguous [3, H, W] (float in [0, 1], or uint8 as is). Contiguous
+    CHW matters: collating (stacking) strided channels-last views is ~1.6× slower."""
+    t = torch.from_numpy(img).permute(2, 0, 1).contiguous()
+    return t if dtype == torch.uint8 else t.to(dtype).div_(255.0)
+
+
 def _writable(a: np.ndarray) -> np.ndarray:
     """torch.from_numpy needs a writable, contiguous array (PIL-decoded PNGs are read-only)."""
     return a if a.flags.writeable and a.flags.c_contiguous else np.array(a, order="C")
@@ -138,6 +145,9 @@ class RubikPairs(torch.utils.data.Dataset):
         with_depth: return the release's metric depth maps (the `depth` config).
         maps_at_image_size: resample maps (nearest) to the returned image size so that one
             K per image describes every tensor; False keeps their stored resolution.
+        image_dtype: torch.float32 (default, values in [0, 1]) or another float dtype, or
+            torch.uint8 (values 0..255: 4× less memory to collate and copy to the GPU;
+            convert there with `.float() / 255`).
         transform: callable(item dict) -> item dict, applied last (if it changes the image
             size it must update K, e.g. with `rubik_dataset.geometry.resize_intrinsics`).
         verify: release verification level, as in `load_rubik`.
@@ -146,8 +156,8 @@ class RubikPairs(torch.utils.data.Dataset):
 
     def __init__(self, release_dir, image_root, boxes=None, resize=None, with_masks: bool = True,
                  with_depth: bool = False, transform: Callable[[dict], dict] | None = None, *, overlap=None,
-                 scale=None, angle=None, split: str | None = None, maps_at_image_size: bool = True, verify=None,
-                 cache: str | os.PathLike | None = None):
+                 scale=None, angle=None, split: str | None = None, maps_at_image_size: bool = True,
+                 image_dtype: torch.dtype = torch.float32, verify=None, cache: str | os.PathLike | None = None):
         self.release_dir = Path(release_dir)
         self.image_root = Path(image_root)
         if not self.image_root.is_dir():
@@ -158,6 +168,9 @@ class RubikPairs(torch.utils.data.Dataset):
         self.with_masks, self.with_depth = bool(with_masks), bool(with_depth)
         self.maps_at_image_size = bool(maps_at_image_size)
         self.transform = transform
+        if image_dtype not in (torch.float32, torch.float16, torch.bfloat16, torch.float64, torch.uint8):
+            raise ValueError(f"image_dtype: expected a float dtype or torch.uint8, got {image_dtype}")
+        self.image_dtype = image_dtype
         ensure_release(self.release_dir, verify=verify)
         sel = dict(boxes=boxes, overlap=overlap, scale=scale, angle=angle)
         t = read_pairs(self.release_dir, split, **sel, columns=_LIGHT, verify="off")
@@ -261,7 +274,7 @@ class RubikPairs(torch.utils.data.Dataset):
             w0, h0 = (int(v) for v in sizes[i])
             size = output_size(w0, h0, self.resize)
             img = read_image(self.image_root, str(names[i]), size, expected=(w0, h0))
-            item[f"image{s}"] = torch.from_numpy(img).permute(2, 0, 1).float().div_(255.0)
+            item[f"image{s}"] = to_tensor(img, self.image_dtype)
             item[f"K{s}"] = torch.from_numpy(resize_intrinsics(K[i], (w0, h0), size))
             item[f"size{s}"] = torch.tensor(size, dtype=torch.int64)
             item[f"scale{s}"] = torch.tensor([size[0] / w0, size[1] / h0], dtype=torch.float64)

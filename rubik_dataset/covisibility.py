@@ -10,7 +10,7 @@ sides of a pair may differ in size and intrinsics. NumPy in -> NumPy out, torch 
 (B, 3, 3), the pose (4, 4) or (B, 4, 4).
 
 How it is computed (and why it is fast). A direct transcription of SPEC §2 makes a
-few dozen passes over (B, H, W, 3) tensors. Here the per-pixel work of one direction
+few dozen memory-bound passes over (B, H, W, 3) tensors. Here the per-pixel work of one direction
 is reduced algebraically to a handful of scalars:
 
 - X2 = D1 · (R K1⁻¹) p1 + t: one 3×3 matrix per pair, precomputed in float64.
@@ -19,9 +19,8 @@ is reduced algebraically to a handful of scalars:
   c = (Rᵀ t).z. The relative test is evaluated as |D̂1 − D1| > tau · D1 (no division).
 - Distances and angles need no change of frame: ‖X1‖ = ‖X2 − t‖,
   ‖X1 − c2‖ = ‖X2‖ and angle(X1, X1 − c2) = angle(X2 − t, X2).
-- Invalid depths are turned into NaN once, so "any bilinear tap is invalid" is
-  simply "the sampled depth is NaN" (NaN survives a zero weight), and the four taps
-  are gathers on the flattened map.
+- Pixel coordinates come from broadcast aranges and the four bilinear taps are
+  indexed loads, so a compiled kernel derives everything from its loop indices.
 - The medians are exact without sorting everything: a per-pair histogram finds the
   bin(s) holding the middle rank(s); only the few values in those bins are sorted.
 
@@ -314,7 +313,8 @@ def _nanmedian_rows(parts, nbins: int) -> torch.Tensor:
     offset = torch.arange(B, device=device)[:, None] * (nbins + 1)
     vals, rows = [], []
     for x, keys in parts:
-        lo, hi = (b_lo + offset).to(keys.dtype), (b_hi + offset).to(keys.dtype)
+        shape = (B,) + (1,) * (keys.dim() - 1)
+        lo, hi = (b_lo + offset).to(keys.dtype).reshape(shape), (b_hi + offset).to(keys.dtype).reshape(shape)
         sel = (keys >= lo) & (keys <= hi)
         idx = sel.reshape(-1).nonzero()[:, 0]
         vals.append(x.reshape(-1)[idx])

@@ -1,6 +1,6 @@
 """Matchers: protocol, registry, module:callable, SIFT/ORB on a known warp, the oracle,
 and the kornia / vismatch adapters' plumbing (random weights) and their failure messages."""
-import sys
+import importlib.util
 
 import cv2
 import numpy as np
@@ -162,9 +162,6 @@ def test_adapters_fail_clearly_without_weights_or_package(tmp_path):
         KorniaLoFTR(weights=str(tmp_path / "missing.ckpt"))
     with pytest.raises(RubikError, match="not found"):
         KorniaDISK(disk_weights=str(tmp_path / "missing.pth"))
-    if "vismatch" not in sys.modules:
-        try:
-            import vismatch  # noqa: F401
-        except ImportError:
-            with pytest.raises(RubikError, match="pip install vismatch"):
-                get_matcher("vismatch:superpoint-lightglue")
+    if importlib.util.find_spec("vismatch") is None:  # where vismatch is installed this path cannot run
+        with pytest.raises(RubikError, match="pip install vismatch"):
+            get_matcher("vismatch:superpoint-lightglue")

@@ -151,6 +151,14 @@ def test_test_preset_plan_covers_a_turn():
            if f.channel == "CAM_FRONT"]
     assert abs(np.degrees(np.angle(np.exp(1j * (yaw[-1] - yaw[0]))))) > 30  # the car turns
     assert set(np.diff(sorted({f.timestamp for f in p.frames if f.channel == 'CAM_BACK'}))) <= {83333, 83334}
+    # the ground is levelled under the driven frames: no mean height, no mean tilt in the world frame
+    E = np.array([f.world_from_ego_true for f in p.frames])
+    P = np.array([f.world_from_ego_planar for f in p.frames])
+    assert abs(E[:, 2, 3].mean()) < 1e-3 and np.abs(E[:, 2, 3]).max() > 0.01
+    Rw = np.einsum("nij,nkj->nik", E[:, :3, :3], P[:, :3, :3])  # world-frame tilt of each frame
+    U, _, Vt = np.linalg.svd(Rw.mean(0))
+    assert G.rotation_error_deg(np.eye(3), U @ Vt) < 0.05
+    assert G.rotation_error_deg(np.eye(3), Rw).max() > 0.5  # while each frame is tilted
 
 
 def _digest(root: Path) -> str:
@@ -165,7 +173,7 @@ def _digest(root: Path) -> str:
 def test_synth_tree_layout_truth_and_determinism(tmp_path):
     kw = dict(scenes=1, seed=3, width=32, height=18, duration=0.5, progress=False)
     a = synth.main(tmp_path / "a", **kw)
-    b = synth.main(tmp_path / "b", **kw)
+    b = synth.main(tmp_path / "b", **kw, workers=2)  # same bytes whatever the parallelism
     assert _digest(a) == _digest(b)
     assert _digest(a) != _digest(synth.main(tmp_path / "c", **{**kw, "seed": 4}))
     rows = pq.read_table(a / "truth" / "cameras.parquet").to_pylist()
