@@ -164,15 +164,17 @@ def main(argv=None) -> None:
     p.add_argument("--out", type=Path, default=Path("outputs/bench_build"))
     p.add_argument("--quick", action="store_true", help="tiny world only (no larger world, fewer sizes)")
     p.add_argument("--pairs", type=int, default=300, help="pairs of the resolution study")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (1 is fastest on a shared machine: the core's small ops oversubscribe)")
     args = p.parse_args(argv)
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, python {sys.version.split()[0]}")
 
     tiny = bench_world("tiny", args.out, dict(synth.TEST_PRESET), build.TEST_CONFIG)
     if not args.quick:
-        conf = dataclasses.replace(build.TEST_CONFIG, resolution=(200, 113), pairs_per_box=50)
-        bench_world("larger", args.out, dict(scenes=2, seed=1), conf)
+        conf = dataclasses.replace(build.TEST_CONFIG, pairs_per_box=50)
+        bench_world("larger", args.out, dict(scenes=2, seed=1, width=320, height=180, duration=3.0, workers=2), conf)
     bench_streaming((300, 900) if args.quick else (500, 1500, 3000))
     bench_resolution(tiny["world"], args.out / "resolution-work", args.pairs)
     print(f"\npeak RSS of this benchmark process: {_rss_mb():.0f} MB")

@@ -74,8 +74,9 @@ class BuildConfig:
         return d
 
 
-# CI: the conftest world (1 scene of 320×180 images), exact depth, small maps, few pairs.
-TEST_CONFIG = BuildConfig(split=None, scenes="all", depth="truth", resolution=(160, 90), pairs_per_box=8,
+# CI: the conftest world (1 scene of 320×180 images), exact depth, maps at 1/4 (like 400×225
+# for nuScenes' 1600×900), few pairs.
+TEST_CONFIG = BuildConfig(split=None, scenes="all", depth="truth", resolution=(80, 45), pairs_per_box=8,
                           chunk_pairs=512, batch_size=32, device="cpu", version="0.0.0-test")
 # `rubik demo` (kwargs, see rubik_dataset/demo.py).
 DEMO_CONFIG = dict(split=None, scenes="all", depth="truth", resolution=(200, 113), pairs_per_box=20,

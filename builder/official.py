@@ -38,9 +38,9 @@ import numpy as np
 import pyarrow as pa
 
 from .. import __version__, schema
-from ..errors import InputDataError, RubikError
+from ..errors import InputDataError
 
-DEFAULT_RESOLUTION = (400, 225)
+DEFAULT_RESOLUTION = (400, 225)  # the builder's default working resolution (builder/depth.py)
 SOURCE_DIRS = ("sweeps", "samples")  # the authors' images are sweeps; keyframes live in samples/
 
 
@@ -310,6 +310,19 @@ def _criteria(pairs: list, images: dict, src: DepthSource, tau: float, eps_deg: 
     return out, maps
 
 
+@dataclass(frozen=True)
+class _ResolvedPair:
+    p: OfficialPair
+    box: int
+    image1: str
+    image2: str
+    pair_id: str
+
+    @property
+    def rel_pose(self):
+        return self.p.rel_pose
+
+
 def import_official(json_path, root, out, depth=None, *, split: str = "test", version: str = "1.0.0-official",
                     boxes: str = "paper", resolution=DEFAULT_RESOLUTION, provider_conf: dict | None = None,
                     tau: float = 0.05, eps_deg: float = 5.0, batch_size: int = 8, work_dir=None,
@@ -462,19 +475,6 @@ def import_official(json_path, root, out, depth=None, *, split: str = "test", ve
     return out
 
 
-@dataclass(frozen=True)
-class _ResolvedPair:
-    p: OfficialPair
-    box: int
-    image1: str
-    image2: str
-    pair_id: str
-
-    @property
-    def rel_pose(self):
-        return self.p.rel_pose
-
-
 def _in_box(box, overlap, scale, angle) -> bool:
     from ..boxes import assign_bins
 
@@ -515,9 +515,9 @@ def export_official(release_dir, out_json, split: str | None = None, indent: int
 # --------------------------------------------------------------------------- CLI
 def configure_import_cli(parser: argparse.ArgumentParser) -> None:
     parser.description = (parser.description or "") + (
-        "\n\nThe file is {box: {scene: {\"('img1.jpg', 'img2.jpg')\": {K1, K2, rel_pose}}}} (the authors' "
-        "release); images are looked up under ROOT/sweeps/<CHANNEL>/. Without --depth the criteria and "
-        "co-visibility maps are null."
+        "\n\nThe file is {box: {scene: {\"('img1.jpg', 'img2.jpg')\": {K1, K2, rel_pose}}}} (the authors'\n"
+        "release); images are looked up under ROOT/sweeps/<CHANNEL>/. Without --depth the criteria\n"
+        "and co-visibility maps are null."
         "\n\nexamples:\n  rubik import-official rubik.json --root /data/nuscenes --out releases/rubik-official"
         "\n  rubik import-official rubik.json --root /data/nuscenes --out releases/rubik-official --depth unidepths/")
     parser.add_argument("json", type=Path, help="the authors' rubik.json")

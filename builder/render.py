@@ -21,60 +21,103 @@ Tensor = torch.Tensor
 
 
 # --------------------------------------------------------------------------- noise
-def _hash(ix: Tensor, iy: Tensor, iz: Tensor, seed) -> Tensor:
-    """Deterministic integer hash of lattice points -> [0, 1] (int64 arithmetic, no overflow)."""
-    h = (ix * 73856093) ^ (iy * 19349663) ^ (iz * 83492791) ^ (seed * 2654435761 + 0x5BD1E995)
+# The hash runs in int32: multiplication and xor wrap modulo 2**32, and every step keeps
+# only low bits (& 0x7FFFFFFF, & 0xFFFF), so the values are bit-identical to the int64
+# formulation at twice the SIMD width.
+_HX, _HY, _HZ = 73856093, 19349663, 83492791
+
+
+def _seed_term(seed):
+    """seed * 2654435761 + 0x5BD1E995 wrapped to int32 (Python int or int tensor)."""
+    if isinstance(seed, Tensor):
+        return ((seed.long() * 2654435761 + 0x5BD1E995) & 0xFFFFFFFF).to(torch.int32)
+    s = (int(seed) * 2654435761 + 0x5BD1E995) & 0xFFFFFFFF
+    return s - (1 << 32) if s >= 1 << 31 else s
+
+
+def _finish(h: Tensor) -> Tensor:
+    """Avalanche of the mixed lattice key -> 16-bit integer (int32 tensor)."""
     h = h & 0x7FFFFFFF
     h = ((h ^ (h >> 13)) * 1274126177) & 0x7FFFFFFF
-    h = h ^ (h >> 16)
-    return (h & 0xFFFF).to(torch.float32) / 65535.0
+    return (h ^ (h >> 16)) & 0xFFFF
+
+
+def _hash(ix: Tensor, iy: Tensor, iz: Tensor, seed) -> Tensor:
+    """Deterministic integer hash of lattice points -> [0, 1]."""
+    h = (ix.int() * _HX) ^ (iy.int() * _HY) ^ (iz.int() * _HZ) ^ _seed_term(seed)
+    return _finish(h).to(torch.float32) / 65535.0
 
 
 def hash_cell(ix: Tensor, iy: Tensor, seed, k: int = 0) -> Tensor:
     """A uniform [0,1] random value per integer cell (ix, iy) and object seed."""
-    return _hash(ix.long(), iy.long(), torch.full_like(ix.long(), k), seed)
+    return _hash(ix, iy, torch.full_like(ix, k, dtype=torch.int32), seed)
 
 
 def value_noise(x: Tensor, y: Tensor, z: Tensor | None, seed) -> Tensor:
     """Smooth value noise in [-1, 1] (2-D when z is None)."""
     xf, yf = torch.floor(x), torch.floor(y)
-    ix, iy = xf.long(), yf.long()
     fx, fy = x - xf, y - yf
     wx, wy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
+    # per-axis key terms, shared by the 4 (8) lattice corners: (i + 1) * A == i * A + A mod 2**32
+    hx0 = xf.int() * _HX
+    hx1 = hx0 + _HX
+    hy0 = yf.int() * _HY
+    hy1 = hy0 + _HY
+    st = _seed_term(seed)
     if z is None:
-        iz, wz, layers = torch.zeros_like(ix), None, (0,)
+        keys, wz = [st], None
     else:
         zf = torch.floor(z)
-        iz, fz = zf.long(), z - zf
-        wz, layers = fz * fz * (3 - 2 * fz), (0, 1)
+        fz = z - zf
+        wz = fz * fz * (3 - 2 * fz)
+        hz0 = zf.int() * _HZ
+        keys = [hz0 ^ st, (hz0 + _HZ) ^ st]
     out = []
-    for dz in layers:
-        h00 = _hash(ix, iy, iz + dz, seed)
-        h10 = _hash(ix + 1, iy, iz + dz, seed)
-        h01 = _hash(ix, iy + 1, iz + dz, seed)
-        h11 = _hash(ix + 1, iy + 1, iz + dz, seed)
+    for kz in keys:
+        a0, a1 = hx0 ^ kz, hx1 ^ kz
+        h00, h10 = _finish(a0 ^ hy0).float(), _finish(a1 ^ hy0).float()
+        h01, h11 = _finish(a0 ^ hy1).float(), _finish(a1 ^ hy1).float()
         a = h00 + (h10 - h00) * wx
-        b = h01 + (h11 - h01) * wx
-        out.append(a + (b - a) * wy)
+        out.append(a + (h01 + (h11 - h01) * wx - a) * wy)
     v = out[0] if wz is None else out[0] + (out[1] - out[0]) * wz
-    return 2 * v - 1
+    return v * (2 / 65535.0) - 1
 
 
 def fbm(x: Tensor, y: Tensor, seed, freq: float, octaves: int, footprint: Tensor,
         z: Tensor | None = None, gain: float = 0.55) -> Tensor:
-    """Fractal noise (~[-1, 1]); octaves whose wavelength is under ~2 pixels fade to their mean (0)."""
+    """Fractal noise (~[-1, 1]); octaves whose wavelength is under ~2 pixels fade to their mean (0).
+
+    The fade only shrinks with the octave, so each octave is evaluated on the pixels
+    where the previous one was still visible (distant pixels stop after a few octaves)."""
     total = torch.zeros_like(x)
-    amp, norm = 1.0, 0.0
+    norm = sum(gain ** k for k in range(octaves))
+    half_inv_fp = 0.5 / footprint.clamp_min(1e-6)
+    amp = 1.0
     c, s = math.cos(0.61), math.sin(0.61)  # rotate each octave: no axis-aligned lattice artefacts
+    sel = None  # indices into the full arrays once compacted
     for k in range(octaves):
-        fade = ((1.0 / freq) / footprint.clamp_min(1e-6) / 2.0 - 1.0).clamp(0, 1)
-        n = value_noise(x * freq, y * freq, None if z is None else z * freq, seed * 31 + k)
-        total = total + amp * fade * n
-        norm += amp
+        fade = (half_inv_fp / freq - 1.0).clamp(0, 1)
+        live = fade > 0
+        n_live = int(live.sum())
+        if n_live == 0:
+            break
+        if n_live < 0.8 * len(fade):  # compact to the pixels that still see this octave
+            idx = torch.nonzero(live)[:, 0]
+            x, y, fade, half_inv_fp = x[idx], y[idx], fade[idx], half_inv_fp[idx]
+            z = None if z is None else z[idx]
+            if not isinstance(seed, (int, float)):
+                seed = seed[idx]
+            sel = idx if sel is None else sel[idx]
+        kseed = seed * 31 + k
+        n = value_noise(x * freq, y * freq, None if z is None else z * freq, kseed)
+        if sel is None:
+            total += (amp / norm) * fade * n
+        else:
+            total.index_add_(0, sel, (amp / norm) * fade * n)
         x, y = c * x - s * y, s * x + c * y
         freq *= 2.03
         amp *= gain
-    return total / norm
+    return total
 
 
 def _edge_fade(scale: float, footprint: Tensor) -> Tensor:
@@ -87,24 +130,50 @@ def _blobs(n: Tensor, threshold: float, width: float = 0.08) -> Tensor:
     return ((n - threshold) / width).clamp(0, 1)
 
 
+def _masked(mask: Tensor, fill: float, fn, *cols: Tensor) -> Tensor:
+    """fn(*cols) on the rows where mask is set, `fill` elsewhere (per-pixel functions only)."""
+    out = torch.full(mask.shape, fill, dtype=torch.float32, device=mask.device)
+    idx = torch.nonzero(mask)[:, 0]
+    if len(idx):
+        out[idx] = fn(*(c[idx] for c in cols))
+    return out
+
+
 def _rgb(r, g, b, like: Tensor) -> Tensor:
     return torch.tensor([r, g, b], dtype=torch.float32, device=like.device)
 
 
 # --------------------------------------------------------------------------- materials
 def _ground(world: W.World, P: Tensor, fp: Tensor) -> Tensor:
+    """Road, sidewalk or lot albedo; each texture is evaluated only on its own pixels."""
     x64, y64 = P[:, 0].double(), P[:, 1].double()
     cls, dx, dy = world.ground_class(x64, y64)
     x, y = P[:, 0], P[:, 1]
     dx, dy = dx.float(), dy.float()
-    n1 = fbm(x, y, 11, 0.08, 4, fp)
-    n2 = fbm(x, y, 12, 1.5, 5, fp)
+    out = torch.empty_like(P)
+    paved = torch.nonzero(cls < 2)[:, 0]
+    if len(paved):
+        xp, yp, fpp = x[paved], y[paved], fp[paved]
+        n1 = fbm(xp, yp, 11, 0.08, 4, fpp)
+        n2 = fbm(xp, yp, 12, 1.5, 5, fpp)
+        is_road = cls[paved] == 0
+        for rows, fn in ((torch.nonzero(is_road)[:, 0], _road), (torch.nonzero(~is_road)[:, 0], _sidewalk)):
+            if len(rows):
+                r = paved[rows]
+                out[r] = fn(world, x[r], y[r], dx[r], dy[r], fp[r], n1[rows], n2[rows])
+    lot = torch.nonzero(cls == 2)[:, 0]
+    if len(lot):
+        out[lot] = _lot(x[lot], y[lot], fp[lot])
+    return out
+
+
+def _road(world, x, y, dx, dy, fp, n1, n2) -> Tensor:
     # asphalt: dark grey, repaired patches, fine grain
     patches = _blobs(fbm(x, y, 13, 0.25, 4, fp), 0.2) * _edge_fade(0.8, fp)
     spots = _blobs(fbm(x, y, 15, 1.2, 3, fp), 0.35) * _edge_fade(0.25, fp)
     stains = _blobs(fbm(x, y, 16, 0.6, 3, fp), 0.3, 0.15) * _edge_fade(0.5, fp)
     asphalt = (0.30 + 0.05 * n1 + 0.16 * n2 - 0.10 * patches + 0.16 * spots - 0.08 * stains)[:, None] \
-        * _rgb(1.0, 1.0, 1.02, P)
+        * _rgb(1.0, 1.0, 1.02, x)
     # road markings (worn): centre dashes, parking-lane lines, crosswalks next to intersections
     wear = (0.75 + 0.25 * fbm(x, y, 14, 2.0, 3, fp)).clamp(0, 1)
     on_x_street = dy < dx  # the nearest street runs along x
@@ -117,9 +186,13 @@ def _ground(world: W.World, P: Tensor, fp: Tensor) -> Tensor:
     cross_band = (other > W.ROAD_HALF + 0.6) & (other < W.ROAD_HALF + 3.4) & (across < W.ROAD_HALF - 0.3)
     zebra = cross_band & (torch.remainder(torch.where(on_x_street, y, x), 1.2) < 0.6)
     paint = ((dash | lane).float() * lw + zebra.float() * _edge_fade(0.6, fp)) * wear
-    paint_col = torch.where(dash[:, None], _rgb(0.85, 0.75, 0.35, P), _rgb(0.86, 0.86, 0.84, P))
+    paint_col = torch.where(dash[:, None], _rgb(0.85, 0.75, 0.35, x), _rgb(0.86, 0.86, 0.84, x))
     road = asphalt * (1 - paint[:, None]) + paint_col * paint[:, None]
-    # sidewalk: paving tiles with per-tile tone, grout lines, stains; a bright curb strip
+    return road * 0.7 if world.weather == "rain" else road
+
+
+def _sidewalk(world, x, y, dx, dy, fp, n1, n2) -> Tensor:
+    # paving tiles with per-tile tone, grout lines, stains; a bright curb strip
     tile = 0.6
     tx, ty = torch.floor(x / tile), torch.floor(y / tile)
     tone = hash_cell(tx, ty, 21)
@@ -128,15 +201,15 @@ def _ground(world: W.World, P: Tensor, fp: Tensor) -> Tensor:
     dirt = _blobs(fbm(x, y, 22, 0.7, 3, fp), 0.25) * _edge_fade(0.4, fp)
     paving = (0.52 + 0.25 * tone * _edge_fade(tile, fp) + 0.08 * n1 + 0.14 * n2 - 0.2 * grout - 0.18 * dirt)
     paving = torch.where(d_curb < 0.25, 0.72 + 0.05 * n2, paving)
-    side = paving[:, None] * _rgb(1.0, 0.97, 0.92, P)
+    return paving[:, None] * _rgb(1.0, 0.97, 0.92, x)
+
+
+def _lot(x, y, fp) -> Tensor:
     # lots between buildings: grass / gravel mix
     mix = (0.5 + 0.9 * fbm(x, y, 31, 0.15, 3, fp)).clamp(0, 1)[:, None]
-    grass = (0.35 + 0.15 * fbm(x, y, 32, 3.0, 4, fp))[:, None] * _rgb(0.55, 0.75, 0.35, P)
-    gravel = (0.5 + 0.15 * fbm(x, y, 33, 4.0, 4, fp))[:, None] * _rgb(0.8, 0.75, 0.65, P)
-    lot = mix * grass + (1 - mix) * gravel
-    if world.weather == "rain":
-        road = road * 0.7
-    return torch.where((cls == 0)[:, None], road, torch.where((cls == 1)[:, None], side, lot))
+    grass = (0.35 + 0.15 * fbm(x, y, 32, 3.0, 4, fp))[:, None] * _rgb(0.55, 0.75, 0.35, x)
+    gravel = (0.5 + 0.15 * fbm(x, y, 33, 4.0, 4, fp))[:, None] * _rgb(0.8, 0.75, 0.65, x)
+    return mix * grass + (1 - mix) * gravel
 
 
 _FACADE_PALETTE = [
@@ -174,21 +247,27 @@ def _facade(world: W.World, P: Tensor, N: Tensor, seed: Tensor, anchor: Tensor, 
     shop_cell = hash_cell(torch.floor(u / 5.0) + 977 * s0, s0 * 0, 43)
     shop = (iv < 1) & (v > 0.3) & (v < 2.4) & (torch.remainder(u, 5.0) > 0.6) & (shop_cell > 0.3)
     sign = (iv < 1) & (v > 2.55) & (v < 3.1) & (shop_cell > 0.45)
-    wall_n = fbm(u, v, 51, 0.4, 5, fp) + 0.5 * fbm(u, v, 52 + s0 % 7, 3.0, 3, fp)
+    wall_px = ~roof  # wall textures are only evaluated where a wall is seen
+    wall_n = _masked(wall_px, 0.0, lambda u, v, fp, s0: fbm(u, v, 51, 0.4, 5, fp) + 0.5 * fbm(u, v, 52 + s0 % 7, 3.0, 3, fp),
+                     u, v, fp, s0)
     brick = (s0 % 3 == 0)
     mortar = brick & ((torch.remainder(v, 0.075) < 0.012) |
                       (torch.remainder(u + 0.125 * (torch.floor(v / 0.075) % 2), 0.25) < 0.012))
     slab = (iv >= 1) & (torch.remainder(v - g0, floor_h) < 0.18)
     wall = base * (0.8 + 0.45 * wall_n)[:, None]
     # dirt and weathering blobs at two scales, posters/graffiti near the ground
-    grime = _blobs(fbm(u, v, 55 + s0 % 11, 0.6, 3, fp), 0.25) * _edge_fade(0.6, fp)
-    flecks = _blobs(fbm(u, v, 56 + s0 % 5, 2.5, 2, fp), 0.4) * _edge_fade(0.2, fp)
+    grime = _masked(wall_px, 0.0, lambda u, v, fp, s0: _blobs(fbm(u, v, 55 + s0 % 11, 0.6, 3, fp), 0.25)
+                    * _edge_fade(0.6, fp), u, v, fp, s0)
+    flecks = _masked(wall_px, 0.0, lambda u, v, fp, s0: _blobs(fbm(u, v, 56 + s0 % 5, 2.5, 2, fp), 0.4)
+                     * _edge_fade(0.2, fp), u, v, fp, s0)
     wall = wall * (1 - 0.35 * grime + 0.3 * flecks)[:, None]
-    poster = (v < 2.4) & (v > 0.4) & (_blobs(fbm(u, v * 2.0, 57 + s0 % 13, 0.5, 2, fp), 0.3, 0.03) > 0.5)
+    low = (v < 2.4) & (v > 0.4) & wall_px
+    poster = low & (_masked(low, 0.0, lambda u, v, fp, s0: _blobs(fbm(u, v * 2.0, 57 + s0 % 13, 0.5, 2, fp), 0.3, 0.03),
+                            u, v, fp, s0) > 0.5)
     poster_col = torch.stack([hash_cell(torch.floor(u / 1.3), s0, 60 + k) for k in range(3)], -1) * 0.85 + 0.1
     wall = wall * (1 - 0.25 * (mortar.float() * _edge_fade(0.075, fp)))[:, None]
     wall = wall * (1 - 0.12 * slab.float() * _edge_fade(0.18, fp))[:, None]
-    glass_t = (0.08 + 0.4 * cell2 + 0.1 * fbm(u, v, 53, 1.0, 2, fp))
+    glass_t = (0.08 + 0.4 * cell2 + 0.1 * _masked(is_win & wall_px, 0.0, lambda u, v, fp: fbm(u, v, 53, 1.0, 2, fp), u, v, fp))
     curtain = (cell > 0.5) & (fv > (cell - 0.75) * win_h) & (fu.abs() < ww / 2 - 0.12)
     glass = glass_t[:, None] * _rgb(0.85, 0.95, 1.1, P)
     curtain_col = torch.stack([hash_cell(iu + 977 * s0, iv, 45 + k) for k in range(3)], -1) * 0.6 + 0.35
@@ -200,7 +279,8 @@ def _facade(world: W.World, P: Tensor, N: Tensor, seed: Tensor, anchor: Tensor, 
     col = torch.where(shop[:, None], (0.18 + 0.15 * cell2)[:, None] * _rgb(0.9, 1.0, 1.1, P), col)
     col = torch.where(sign[:, None], sign_col, col)
     col = torch.where((poster & ~shop & ~sign)[:, None], poster_col, col)
-    roof_col = (0.42 + 0.08 * fbm(P[:, 0], P[:, 1], 54, 0.5, 5, fp))[:, None] * _rgb(1, 1, 1, P)
+    roof_col = (0.42 + 0.08 * _masked(roof, 0.0, lambda x, y, fp: fbm(x, y, 54, 0.5, 5, fp), P[:, 0], P[:, 1], fp)
+                )[:, None] * _rgb(1, 1, 1, P)
     col = torch.where(roof[:, None], roof_col, col)
     # lit windows at night (emissive)
     lit = is_win & (~frame) & (cell2 > 0.45) & ~roof
@@ -338,16 +418,21 @@ def render_camera(world: W.World, K: np.ndarray, cam_from_world: np.ndarray, hei
     order_t = torch.as_tensor(order, device=d.device)
     o, d, dc = o[order_t], d[order_t], dc[order_t]
     dn = d.cpu().numpy()
+    # the four corner pixels of each tile (row-major inside the tile), in cyclic order:
+    # every ray of the tile lies in the pyramid they span
+    n_tx = (width + tile - 1) // tile
+    corner_idx = []
+    for ti in range(len(counts)):
+        tw = min(tile, width - (ti % n_tx) * tile)
+        th = counts[ti] // max(tw, 1)
+        corner_idx.append(np.array([0, tw - 1, th * tw - 1, (th - 1) * tw]))
     hits = []
     start = 0
-    for n in counts:
+    for ti, n in enumerate(counts):
         if n == 0:
             continue
         sl = slice(start, start + n)
-        axis = dn[sl].mean(0)
-        axis /= np.linalg.norm(axis)
-        cos_half = float((dn[sl] @ axis).min()) - 1e-6
-        vis = W.cull(world, centre, axis, cos_half)
+        vis = W.cull_frustum(world, centre, dn[start + corner_idx[ti]])
         hits.append(W.intersect(world, o[sl], d[sl], vis))
         start += n
     hit = W.Hit(*(torch.cat([getattr(h, f) for h in hits]) for f in ("t", "normal", "mat", "seed", "anchor")))

@@ -62,8 +62,8 @@ class SfmOptions:
     # per-channel chains together, which weak cross-channel overlap alone does not; the Sim(3)
     # stage still finds the images whose prior is wrong
     position_priors: bool = True
-    prior_sigma_xy_m: float = 0.1
-    prior_sigma_z_m: float = 0.5  # planar heights are the mount heights, not measurements
+    prior_sigma_xy_m: float = 0.03  # planar xy error is mount height × tilt: a few cm
+    prior_sigma_z_m: float = 0.2  # planar heights are the mount heights; the terrain varies ±0.2 m
     num_threads: int = 2
     device: str = "auto"  # "auto" (CUDA when pycolmap has it), "cpu", "cuda"
     seed: int = 0

@@ -64,6 +64,10 @@ class Terrain:
             gy = gy + c * wy
         return gx, gy
 
+    def max_slope(self) -> float:
+        """Upper bound of |grad h| anywhere (for ray marching)."""
+        return float(np.sum(np.abs(self.amp) * np.linalg.norm(self.wave, axis=-1)) + np.hypot(*self.plane[1:]))
+
     def normal(self, x, y):
         """Unit upward normals (..., 3) of the height field."""
         lib = torch if isinstance(x, torch.Tensor) else np
@@ -461,6 +465,55 @@ def cull(world: World, origin: np.ndarray, forward: np.ndarray, cos_half_fov: fl
     return out
 
 
+def _box_corners(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(N, 8, 3) corners of axis-aligned boxes."""
+    sel = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)], bool)
+    return np.where(sel[None], hi[:, None], lo[:, None])
+
+
+def cull_frustum(world: World, origin: np.ndarray, corner_dirs: np.ndarray,
+                 max_dist: float = 250.0) -> dict[str, np.ndarray]:
+    """Indices of the primitives that rays inside a convex pyramid can hit.
+
+    `corner_dirs` (4, 3) are the directions of the pyramid's edges in cyclic order (the
+    extreme rays of an image tile; every ray of the tile is a positive combination of
+    them). A primitive is dropped when its bounding box (sphere) lies entirely outside
+    one side plane, which is exact and much tighter than a bounding-sphere cone for long
+    buildings; the distance limit is `cull`'s."""
+    axis = corner_dirs.sum(0)
+    normals = np.cross(corner_dirs, np.roll(corner_dirs, -1, axis=0))  # (4, 3), through the apex
+    normals *= np.where(normals @ axis < 0, -1.0, 1.0)[:, None]
+    normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-300)
+    slack = 1e-6
+    p = world.prims
+    out = {}
+
+    def boxes_out(lo, hi):
+        c = _box_corners(lo, hi) - origin  # (N, 8, 3)
+        return ((c @ normals.T) < -slack).all(1).any(-1)
+
+    def far(centres, radii):
+        return np.linalg.norm(centres - origin, axis=-1) - radii >= max_dist
+
+    lo, hi = p.box_lo, p.box_hi
+    out["box"] = np.nonzero(~(boxes_out(lo, hi) | far((lo + hi) / 2, np.linalg.norm(hi - lo, axis=-1) / 2)))[0]
+    c = p.cyl
+    if len(c):
+        clo = np.stack([c[:, 0] - c[:, 2], c[:, 1] - c[:, 2], c[:, 3]], -1)
+        chi = np.stack([c[:, 0] + c[:, 2], c[:, 1] + c[:, 2], c[:, 4]], -1)
+        ctr = np.stack([c[:, 0], c[:, 1], (c[:, 3] + c[:, 4]) / 2], -1)
+        out["cyl"] = np.nonzero(~(boxes_out(clo, chi) | far(ctr, np.hypot(c[:, 2], (c[:, 4] - c[:, 3]) / 2))))[0]
+    else:
+        out["cyl"] = np.zeros(0, np.int64)
+    s = p.sph
+    if len(s):
+        sd = (s[:, :3] - origin) @ normals.T  # (N, 4) signed distances of the centres
+        out["sph"] = np.nonzero(~((sd < -s[:, 3:4] - slack).any(-1) | far(s[:, :3], s[:, 3])))[0]
+    else:
+        out["sph"] = np.zeros(0, np.int64)
+    return out
+
+
 def intersect(world: World, o: torch.Tensor, d: torch.Tensor, visible: dict[str, np.ndarray] | None = None,
               t_max: float = 400.0, march_steps: int = 10, refine_steps: int = 8, box_group: int = 16) -> Hit:
     """First hit of rays o + t d (R,3) float64 (unit d) with the world.
@@ -570,30 +623,54 @@ def intersect(world: World, o: torch.Tensor, d: torch.Tensor, visible: dict[str,
             q = oo + t[:, None] * dd
             return q[:, 2] - ter.height(q[:, 0], q[:, 1])
 
-        ta, ga = t0, g(t0)
-        lo_t, hi_t, g_lo, g_hi = t0.clone(), t1.clone(), ga.clone(), torch.zeros_like(ga)
-        found = torch.zeros(len(rows), dtype=torch.bool, device=dev)
-        for k in range(1, march_steps + 1):
-            tb = t0 + (t1 - t0) * (k / march_steps)
-            gb = g(tb)
-            new = (~found) & (ga > 0) & (gb <= 0)
-            lo_t, hi_t = torch.where(new, ta, lo_t), torch.where(new, tb, hi_t)
-            g_lo, g_hi = torch.where(new, ga, g_lo), torch.where(new, gb, g_hi)
-            found |= new
-            ta, ga = tb, gb
-        side = torch.zeros(len(rows), dtype=torch.int8, device=dev)
-        for _ in range(refine_steps):
-            denom = g_lo - g_hi
-            good = denom.abs() > 0
-            tm = torch.where(good, (lo_t * -g_hi + hi_t * g_lo) / torch.where(good, denom, _t(1.0, denom)),
-                             (lo_t + hi_t) / 2)
-            gm = g(tm)
-            pos = gm > 0
-            lo_t = torch.where(pos, tm, lo_t)
-            hi_t = torch.where(pos, hi_t, tm)
-            g_lo = torch.where(pos, gm, torch.where(side == -1, g_lo / 2, g_lo))
-            g_hi = torch.where(pos, torch.where(side == 1, g_hi / 2, g_hi), gm)
-            side = torch.where(pos, _t(1, side), _t(-1, side))
+        # Rays steeper than the terrain's steepest slope cross it exactly once in [t0, t1]
+        # (g is strictly decreasing): bracket directly. Only grazing rays need the march.
+        ga = g(t0)
+        g1 = g(t1)
+        hyp = dd[:, :2].norm(dim=-1)
+        mono = dd[:, 2] + ter.max_slope() * hyp * (1 + 1e-6) + 1e-12 < 0
+        lo_t, hi_t, g_lo, g_hi = t0.clone(), t1.clone(), ga.clone(), g1.clone()
+        found = mono & (ga > 0) & (g1 <= 0)
+        sub = torch.nonzero(~mono)[:, 0]
+        if len(sub):
+            s0, s1, ta, gs = t0[sub], t1[sub], t0[sub], ga[sub]
+            lo_s, hi_s, glo_s, ghi_s = s0.clone(), s1.clone(), gs.clone(), torch.zeros_like(gs)
+            fs = torch.zeros(len(sub), dtype=torch.bool, device=dev)
+            oo_all, dd_all = oo, dd
+            oo, dd = oo_all[sub], dd_all[sub]
+            for k in range(1, march_steps + 1):
+                tb = s0 + (s1 - s0) * (k / march_steps)
+                gb = g(tb)
+                new = (~fs) & (gs > 0) & (gb <= 0)
+                lo_s, hi_s = torch.where(new, ta, lo_s), torch.where(new, tb, hi_s)
+                glo_s, ghi_s = torch.where(new, gs, glo_s), torch.where(new, gb, ghi_s)
+                fs |= new
+                ta, gs = tb, gb
+            oo, dd = oo_all, dd_all
+            lo_t[sub], hi_t[sub], g_lo[sub], g_hi[sub], found[sub] = lo_s, hi_s, glo_s, ghi_s, fs
+        # Illinois regula falsi on the bracketed rays (wider brackets for the direct ones:
+        # a few more steps, stopped once every residual is at rounding level)
+        act = torch.nonzero(found)[:, 0]
+        if len(act):
+            oo, dd = oo[act], dd[act]
+            lt, ht, gl, gh = lo_t[act], hi_t[act], g_lo[act], g_hi[act]
+            side = torch.zeros(len(act), dtype=torch.int8, device=dev)
+            for _ in range(refine_steps + 6):
+                denom = gl - gh
+                good = denom.abs() > 0
+                tm = torch.where(good, (lt * -gh + ht * gl) / torch.where(good, denom, _t(1.0, denom)),
+                                 (lt + ht) / 2)
+                gm = g(tm)
+                pos = gm > 0
+                lt = torch.where(pos, tm, lt)
+                ht = torch.where(pos, ht, tm)
+                gl = torch.where(pos, gm, torch.where(side == -1, gl / 2, gl))
+                gh = torch.where(pos, torch.where(side == 1, gh / 2, gh), gm)
+                side = torch.where(pos, _t(1, side), _t(-1, side))
+                if float(gm.abs().max()) < 1e-11:
+                    break
+            lo_t[act], hi_t[act], g_lo[act], g_hi[act] = lt, ht, gl, gh
+            oo, dd = o[rows], d[rows]
         t_ground = torch.where(found, torch.where(g_lo.abs() < g_hi.abs(), lo_t, hi_t), _t(math.inf, t0))
         q = oo + t_ground.nan_to_num(0, 0, 0)[:, None] * dd
         m = torch.full((len(rows),), MAT_GROUND, dtype=torch.int64, device=dev)

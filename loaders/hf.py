@@ -32,7 +32,6 @@ from ..errors import ReleaseError
 from ..schema import MANIFEST_FILE, PAIRS_CONFIG, arrow_schema, hf_features
 from .verify import ensure_release
 
-Range = "tuple[float | None, float | None] | None"
 
 # the keyword of load_rubik -> the criterion column it filters
 CRITERION_ARGS = {"overlap": "overlap_pct", "scale": "scale_ratio", "angle": "viewpoint_deg"}
@@ -111,6 +110,26 @@ def selection_mask(table: pa.Table, boxes=None, overlap=None, scale=None, angle=
     return pc.fill_null(m, False).to_numpy(zero_copy_only=False).astype(bool)
 
 
+def _may_match(rg, file_schema: pa.Schema, sel: dict) -> bool:
+    """False only when the row group's statistics prove that no row matches."""
+    def minmax(col):
+        st = rg.column(file_schema.get_field_index(col)).statistics
+        return (st.min, st.max) if st is not None and st.has_min_max else None
+
+    if sel["boxes"] is not None:
+        r = minmax("box")
+        if r is not None and not any(r[0] <= b <= r[1] for b in _box_ids(sel["boxes"])):
+            return False
+    for arg, crit in CRITERION_ARGS.items():
+        if sel[arg] is None:
+            continue
+        lo, hi = _check_range(arg, sel[arg])
+        r = minmax(crit)
+        if r is not None and (r[1] < lo or r[0] > hi):  # NaN statistics compare False: kept
+            return False
+    return True
+
+
 def _box_ids(boxes) -> list[int]:
     if isinstance(boxes, (int, np.integer)):
         boxes = [boxes]
@@ -145,21 +164,20 @@ def read_pairs(release_dir, split: str | None = None, boxes=None, overlap=None, 
         if not fcols:
             parts.append(pf.read(columns=columns))
             continue
-        mask = selection_mask(pf.read(columns=fcols), **sel)
-        rows = np.flatnonzero(mask)
-        if rows.size == 0:
+        # row groups whose min/max statistics exclude every match are never read
+        groups = [g for g in range(pf.num_row_groups) if _may_match(pf.metadata.row_group(g), pf.schema_arrow, sel)]
+        if not groups:
             continue
-        starts = np.cumsum([0] + [pf.metadata.row_group(i).num_rows for i in range(pf.num_row_groups)])
-        groups = np.unique(np.searchsorted(starts, rows, side="right") - 1)
-        if groups.size == pf.num_row_groups:
-            parts.append(pf.read(columns=columns).take(pa.array(rows)))
+        hit = np.flatnonzero(selection_mask(pf.read_row_groups(groups, columns=fcols), **sel))
+        if hit.size == 0:
             continue
-        t = pf.read_row_groups(groups.tolist(), columns=columns)
-        # row index inside the concatenation of the chosen row groups
-        local_start = np.cumsum([0] + [starts[g + 1] - starts[g] for g in groups[:-1]])
-        g_of_row = np.searchsorted(starts, rows, side="right") - 1
-        pos = np.searchsorted(groups, g_of_row)
-        parts.append(t.take(pa.array(rows - starts[g_of_row] + local_start[pos])))
+        sizes = np.array([pf.metadata.row_group(g).num_rows for g in groups])
+        start = np.concatenate([[0], np.cumsum(sizes)])
+        gi = np.searchsorted(start, hit, side="right") - 1  # index into `groups` of each hit
+        used = np.unique(gi)
+        t = pf.read_row_groups([groups[k] for k in used], columns=columns)
+        used_start = np.concatenate([[0], np.cumsum(sizes[used])])[:-1]
+        parts.append(t.take(pa.array(hit - start[gi] + used_start[np.searchsorted(used, gi)])))
     target = pa.schema([schema.field(c) for c in columns])
     if not parts:
         return target.empty_table()

@@ -94,11 +94,11 @@ def read_image(root: Path, name: str, size: tuple[int, int] | None = None,
     import cv2
 
     path = root / name
-    if not path.is_file():
-        raise InputDataError(f"image {path} not found: is image_root ({root}) the nuScenes root the release "
-                             "was built from? (release paths are relative to it)")
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if img is None:
+    if img is None:  # diagnose only on failure: no extra stat per image on the fast path
+        if not path.is_file():
+            raise InputDataError(f"image {path} not found: is image_root ({root}) the nuScenes root the release "
+                                 "was built from? (release paths are relative to it)")
         raise InputDataError(f"image {path} exists but cannot be decoded (truncated or not an image); "
                              "re-download it")
     h, w = img.shape[:2]
@@ -275,7 +275,7 @@ class RubikPairs(torch.utils.data.Dataset):
             size = output_size(w0, h0, self.resize)
             img = read_image(self.image_root, str(names[i]), size, expected=(w0, h0))
             item[f"image{s}"] = to_tensor(img, self.image_dtype)
-            item[f"K{s}"] = torch.from_numpy(resize_intrinsics(K[i], (w0, h0), size))
+            item[f"K{s}"] = torch.from_numpy(K[i].copy() if size == (w0, h0) else resize_intrinsics(K[i], (w0, h0), size))
             item[f"size{s}"] = torch.tensor(size, dtype=torch.int64)
             item[f"scale{s}"] = torch.tensor([size[0] / w0, size[1] / h0], dtype=torch.float64)
             if self.with_masks:

@@ -348,9 +348,10 @@ def ensure_release(release_dir, verify: str | bool | None = None) -> dict:
 # --------------------------------------------------------------------------- CLI
 def configure_cli(parser: argparse.ArgumentParser) -> None:
     parser.description = (parser.description or "") + (
-        "\n\nChecks the format version, the sha256 of every file listed in manifest.json, the columns and "
-        "types of every Parquet file (rubik_dataset/schema.py), the pair counts per box against boxes.json, "
-        "and per-row consistency (pair ids, bins vs box).\n\nexample:\n  rubik verify releases/rubik-synth")
+        "\n\nChecks the format version, the sha256 of every file listed in manifest.json, the columns\n"
+        "and types of every Parquet file (rubik_dataset/schema.py), the pair counts per box against\n"
+        "boxes.json, and per-row consistency (pair ids, bins vs box). Exit code 1 on any error.\n"
+        "\nexample:\n  rubik verify releases/rubik-synth")
     parser.add_argument("release", type=Path, help="release folder (holds manifest.json)")
     parser.add_argument("--quick", action="store_true", help="skip the sha256 checksums")
     parser.add_argument("--json", type=Path, default=None, help="also write the report as JSON to this file")

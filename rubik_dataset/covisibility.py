@@ -33,6 +33,7 @@ The eager and compiled paths evaluate the same expressions.
 from __future__ import annotations
 
 import math
+import numbers
 import os
 import warnings
 from dataclasses import dataclass
@@ -127,9 +128,9 @@ def _prepare(depth1, depth2, K1, K2, cam2_from_cam1, normals1, normals2, tau, ep
             raise ValueError(f"{name}: expected a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
     inp.n1 = _prepare_normals(normals1, "normals1", inp.d1, inp)
     inp.n2 = _prepare_normals(normals2, "normals2", inp.d2, inp)
-    if not (isinstance(tau, (int, float)) and math.isfinite(tau) and tau > 0):
+    if not (isinstance(tau, numbers.Real) and math.isfinite(tau) and tau > 0):
         raise ValueError(f"tau: expected a positive relative depth tolerance (SPEC: 0.05), got {tau!r}")
-    if not (isinstance(eps_deg, (int, float)) and 0 <= eps_deg < 90):
+    if not (isinstance(eps_deg, numbers.Real) and 0 <= eps_deg < 90):
         raise ValueError(f"eps_deg: expected an angle in [0, 90) degrees (SPEC: 5), got {eps_deg!r}")
     inp.tau = float(tau)
     inp.sin_eps = math.sin(math.radians(eps_deg))
@@ -289,7 +290,7 @@ def _run(fn, *args):
 def _nanmedian_rows(parts, nbins: int) -> torch.Tensor:
     """Exact median per row of the non-NaN values of several (B, ...) arrays taken
     together (mean of the two middle values for an even count, as numpy.median);
-    NaN for an empty row. Returns (B,) float64.
+    NaN for an empty row. Returns the medians (B,) float64 and the counts (B,) int64.
 
     `parts` = [(values, keys)] with keys from `_hist_keys`: one histogram per row
     gives the bin(s) holding the middle rank(s); only the values in those bins are
@@ -310,18 +311,20 @@ def _nanmedian_rows(parts, nbins: int) -> torch.Tensor:
     b_lo = torch.searchsorted(cum, k_lo[:, None], right=True)  # first bin whose cumulative count exceeds the rank
     b_hi = torch.searchsorted(cum, k_hi[:, None], right=True)
     before = torch.where(b_lo > 0, cum.gather(1, (b_lo - 1).clamp_min(0)), torch.zeros_like(b_lo))[:, 0]
+    # a lookup table over all keys that marks each row's bins b_lo..b_hi: one indexed pass selects
     offset = torch.arange(B, device=device)[:, None] * (nbins + 1)
+    marks = torch.zeros(B * (nbins + 1) + 1, dtype=torch.int32, device=device)
+    marks.index_add_(0, (b_lo + offset)[:, 0], torch.ones(B, dtype=torch.int32, device=device))
+    marks.index_add_(0, (b_hi + offset)[:, 0] + 1, torch.full((B,), -1, dtype=torch.int32, device=device))
+    wanted = marks.cumsum(0, dtype=torch.int32)[:-1] > 0
     vals, rows = [], []
     for x, keys in parts:
-        shape = (B,) + (1,) * (keys.dim() - 1)
-        lo, hi = (b_lo + offset).to(keys.dtype).reshape(shape), (b_hi + offset).to(keys.dtype).reshape(shape)
-        sel = (keys >= lo) & (keys <= hi)
-        idx = sel.reshape(-1).nonzero()[:, 0]
+        idx = wanted[keys.reshape(-1)].nonzero()[:, 0]
         vals.append(x.reshape(-1)[idx])
         rows.append(idx // x[0].numel())
     vals, row = torch.cat(vals), torch.cat(rows)
     if vals.numel() == 0:
-        return torch.full((B,), float("nan"), dtype=torch.float64, device=device)
+        return torch.full((B,), float("nan"), dtype=torch.float64, device=device), n
     # sort the candidates by (row, value): a value sort, then a stable sort by row
     order = torch.argsort(vals, stable=True)
     vals, row = vals[order], row[order]
@@ -332,7 +335,7 @@ def _nanmedian_rows(parts, nbins: int) -> torch.Tensor:
     v_lo = vals[(start + k_lo - before).clamp(0, top)].double()
     v_hi = vals[(start + k_hi - before).clamp(0, top)].double()
     med = (v_lo + v_hi) / 2
-    return torch.where(n == 0, torch.full_like(med, float("nan")), med)
+    return torch.where(n == 0, torch.full_like(med, float("nan")), med), n
 
 
 # --------------------------------------------------------------------------- public API
@@ -389,10 +392,9 @@ def pair_criteria(depth1, depth2, K1, K2, cam2_from_cam1, normals1=None, normals
     (l1, r1, a1, kr1, ka1), (l2, r2, a2, kr2, ka2), _ = _maps(inp)
     B, H1, W1 = inp.d1.shape
     _, H2, W2 = inp.d2.shape
-    n_cov = (l1 == COVISIBLE).sum((1, 2)) + (l2 == COVISIBLE).sum((1, 2))
+    scale, n_cov = _nanmedian_rows([(r1, kr1), (r2, kr2)], _NB_RATIO)  # over C12 ∪ C21; n_cov = |C12| + |C21|
+    angle, _ = _nanmedian_rows([(a1, ka1), (a2, ka2)], _NB_ANGLE)
     overlap = n_cov.double() * (100.0 / (H1 * W1 + H2 * W2))
-    scale = _nanmedian_rows([(r1, kr1), (r2, kr2)], _NB_RATIO)  # over C12 ∪ C21
-    angle = _nanmedian_rows([(a1, ka1), (a2, ka2)], _NB_ANGLE)
     if inp.batched:
         conv = (lambda x: x.cpu().numpy()) if inp.numpy else (lambda x: x)
         values = [conv(overlap), conv(scale), conv(angle)]

@@ -308,7 +308,9 @@ def test_exact_median():
     xt = torch.from_numpy(x)
     left, right = xt[:, :700], xt[:, 700:]  # the union of two parts, as for C12 ∪ C21
     parts = [(p, cv._hist_keys(p.float(), cv._NB_RATIO)) for p in (left, right)]
-    med = cv._nanmedian_rows(parts, cv._NB_RATIO).numpy()
+    med, n = cv._nanmedian_rows(parts, cv._NB_RATIO)
+    assert n.tolist() == [r.size for r in rows]
+    med = med.numpy()
     for i, r in enumerate(rows):
         if r.size:
             assert med[i] == np.median(r), i

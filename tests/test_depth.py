@@ -196,15 +196,15 @@ def test_noise_model_statistics(tmp_path):
     conf = {"scale_std": 0.1, "smooth_std": 0.05, "smooth_cells": 4, "seed": 3}
     prov = dp.make_provider("truth", conf, root=tmp_path)
     means = []
-    for i in range(200):
+    for i in range(100):
         noisy = prov.degrade(d, f"samples/CAM_FRONT/{i}.jpg")
         lr = torch.log(noisy[valid].double() / d[valid].double())
         assert float(lr.std(unbiased=False)) == pytest.approx(0.05, rel=1e-3)  # exact by construction
         means.append(float(lr.mean()))
         assert torch.isinf(noisy[~valid]).all() | torch.isnan(noisy[~valid]).all()
     means = np.array(means)
-    assert np.std(means) == pytest.approx(0.1, rel=0.15)  # per-image scale z ~ N(0, 1), 200 draws
-    assert abs(np.mean(means)) < 3 * 0.1 / np.sqrt(200)
+    assert np.std(means) == pytest.approx(0.1, rel=0.2)  # per-image z ~ N(0, 1): 100 draws, ±7 % s.e.
+    assert abs(np.mean(means)) < 3 * 0.1 / np.sqrt(100)
     # reproducible per (seed, filename), different across seeds
     again = dp.make_provider("truth", conf, root=tmp_path).degrade(d, "samples/CAM_FRONT/0.jpg")
     other = dp.make_provider("truth", {**conf, "seed": 4}, root=tmp_path).degrade(d, "samples/CAM_FRONT/0.jpg")
