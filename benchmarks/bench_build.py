@@ -60,7 +60,7 @@ def bench_streaming(sizes=(500, 1500, 3000)) -> None:
     """Candidate generation + sampling for one scene of N images, memory peaks vs N."""
     from rubik_dataset.boxes import paper_boxes
     from rubik_dataset.builder import pairs, sample
-    from rubik_dataset.geometry import make_pose, yaw_rotation
+    from rubik_dataset.geometry import make_pose
 
     print("\n[streaming] one synthetic scene of N images along a 400 m road, 6 cameras per frame")
     base = None

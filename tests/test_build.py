@@ -192,8 +192,8 @@ def test_plain_readers_without_the_package(release_dir):
     code = f"""
 import sys, duckdb, polars as pl, pyarrow.parquet as pq
 d = {str(release_dir / 'data' / 'pairs')!r}
-n_duck = duckdb.sql(f"select count(*) from '{{d}}/*.parquet'").fetchone()[0]
-boxes = duckdb.sql(f"select count(distinct box) from '{{d}}/*.parquet'").fetchone()[0]
+n_duck = duckdb.sql(f"select count(*) from '{{d}}/*.parquet'").fetchall()[0][0]
+boxes = duckdb.sql(f"select count(distinct box) from '{{d}}/*.parquet'").fetchall()[0][0]
 df = pl.read_parquet(d + "/*.parquet")
 t = pq.read_table(d)
 assert n_duck == df.height == t.num_rows > 0 and boxes > 0
