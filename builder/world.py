@@ -64,6 +64,19 @@ class Terrain:
             gy = gy + c * wy
         return gx, gy
 
+    def height_grad(self, x: torch.Tensor, y: torch.Tensor, grad: bool = True):
+        """Torch fast path for ray casting: h and (optionally) dh/dx, dh/dy with all waves
+        in one (N, K) product instead of a Python loop of scalar ops (same formula)."""
+        w = torch.as_tensor(self.wave, dtype=x.dtype, device=x.device)           # (K, 2)
+        amp = torch.as_tensor(self.amp, dtype=x.dtype, device=x.device)
+        arg = torch.addmm(torch.as_tensor(self.phase, dtype=x.dtype, device=x.device), torch.stack([x, y], -1), w.T)
+        c0, c1, c2 = (float(c) for c in self.plane)
+        h = torch.sin(arg) @ amp - (c0 + c1 * x + c2 * y)
+        if not grad:
+            return h, None
+        g = torch.cos(arg) @ (amp[:, None] * w)                                     # (N, 2)
+        return h, (g[:, 0] - c1, g[:, 1] - c2)
+
     def max_slope(self) -> float:
         """Upper bound of |grad h| anywhere (for ray marching)."""
         return float(np.sum(np.abs(self.amp) * np.linalg.norm(self.wave, axis=-1)) + np.hypot(*self.plane[1:]))
@@ -621,7 +634,7 @@ def intersect(world: World, o: torch.Tensor, d: torch.Tensor, visible: dict[str,
 
         def g(t):
             q = oo + t[:, None] * dd
-            return q[:, 2] - ter.height(q[:, 0], q[:, 1])
+            return q[:, 2] - ter.height_grad(q[:, 0], q[:, 1], grad=False)[0]
 
         # Rays steeper than the terrain's steepest slope cross it exactly once in [t0, t1]
         # (g is strictly decreasing): bracket directly. Only grazing rays need the march.
@@ -648,29 +661,31 @@ def intersect(world: World, o: torch.Tensor, d: torch.Tensor, visible: dict[str,
                 ta, gs = tb, gb
             oo, dd = oo_all, dd_all
             lo_t[sub], hi_t[sub], g_lo[sub], g_hi[sub], found[sub] = lo_s, hi_s, glo_s, ghi_s, fs
-        # Illinois regula falsi on the bracketed rays (wider brackets for the direct ones:
-        # a few more steps, stopped once every residual is at rounding level)
+        # Newton on the bracketed rays from the secant point of the bracket, falling back to
+        # bisection whenever a step leaves the bracket (g is smooth and nearly linear along
+        # a ray: 3-4 steps reach rounding level); stops once every residual is below 1e-11 m
         act = torch.nonzero(found)[:, 0]
         if len(act):
-            oo, dd = oo[act], dd[act]
+            oa, da = oo[act], dd[act]
             lt, ht, gl, gh = lo_t[act], hi_t[act], g_lo[act], g_hi[act]
-            side = torch.zeros(len(act), dtype=torch.int8, device=dev)
-            for _ in range(refine_steps + 6):
-                denom = gl - gh
-                good = denom.abs() > 0
-                tm = torch.where(good, (lt * -gh + ht * gl) / torch.where(good, denom, _t(1.0, denom)),
-                                 (lt + ht) / 2)
-                gm = g(tm)
+            denom = gl - gh
+            t = torch.where(denom > 0, (lt * -gh + ht * gl) / torch.where(denom > 0, denom, _t(1.0, denom)),
+                            (lt + ht) / 2)
+            for _ in range(refine_steps + 4):
+                q = oa + t[:, None] * da
+                hq, (gx, gy) = ter.height_grad(q[:, 0], q[:, 1])
+                gm = q[:, 2] - hq
                 pos = gm > 0
-                lt = torch.where(pos, tm, lt)
-                ht = torch.where(pos, ht, tm)
-                gl = torch.where(pos, gm, torch.where(side == -1, gl / 2, gl))
-                gh = torch.where(pos, torch.where(side == 1, gh / 2, gh), gm)
-                side = torch.where(pos, _t(1, side), _t(-1, side))
+                lt = torch.where(pos, t, lt)
+                ht = torch.where(pos, ht, t)
+                slope = da[:, 2] - gx * da[:, 0] - gy * da[:, 1]
+                tn = t - gm / torch.where(slope < 0, slope, _t(-1.0, slope))
+                ok = (slope < 0) & (tn >= lt) & (tn <= ht)
                 if float(gm.abs().max()) < 1e-11:
                     break
-            lo_t[act], hi_t[act], g_lo[act], g_hi[act] = lt, ht, gl, gh
-            oo, dd = o[rows], d[rows]
+                t = torch.where(ok, tn, (lt + ht) / 2)
+            lo_t[act], hi_t[act] = t, t
+            g_lo[act], g_hi[act] = gm, gm
         t_ground = torch.where(found, torch.where(g_lo.abs() < g_hi.abs(), lo_t, hi_t), _t(math.inf, t0))
         q = oo + t_ground.nan_to_num(0, 0, 0)[:, None] * dd
         m = torch.full((len(rows),), MAT_GROUND, dtype=torch.int64, device=dev)
