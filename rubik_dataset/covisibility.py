@@ -311,15 +311,12 @@ def _nanmedian_rows(parts, nbins: int) -> torch.Tensor:
     b_lo = torch.searchsorted(cum, k_lo[:, None], right=True)  # first bin whose cumulative count exceeds the rank
     b_hi = torch.searchsorted(cum, k_hi[:, None], right=True)
     before = torch.where(b_lo > 0, cum.gather(1, (b_lo - 1).clamp_min(0)), torch.zeros_like(b_lo))[:, 0]
-    # a lookup table over all keys that marks each row's bins b_lo..b_hi: one indexed pass selects
     offset = torch.arange(B, device=device)[:, None] * (nbins + 1)
-    marks = torch.zeros(B * (nbins + 1) + 1, dtype=torch.int32, device=device)
-    marks.index_add_(0, (b_lo + offset)[:, 0], torch.ones(B, dtype=torch.int32, device=device))
-    marks.index_add_(0, (b_hi + offset)[:, 0] + 1, torch.full((B,), -1, dtype=torch.int32, device=device))
-    wanted = marks.cumsum(0, dtype=torch.int32)[:-1] > 0
     vals, rows = [], []
     for x, keys in parts:
-        idx = wanted[keys.reshape(-1)].nonzero()[:, 0]
+        shape = (B,) + (1,) * (keys.dim() - 1)
+        lo, hi = (b_lo + offset).to(keys.dtype).reshape(shape), (b_hi + offset).to(keys.dtype).reshape(shape)
+        idx = ((keys >= lo) & (keys <= hi)).reshape(-1).nonzero()[:, 0]
         vals.append(x.reshape(-1)[idx])
         rows.append(idx // x[0].numel())
     vals, row = torch.cat(vals), torch.cat(rows)
