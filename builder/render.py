@@ -433,9 +433,10 @@ def render_camera(world: W.World, K: np.ndarray, cam_from_world: np.ndarray, hei
             continue
         sl = slice(start, start + n)
         vis = W.cull_frustum(world, centre, dn[start + corner_idx[ti]])
-        hits.append(W.intersect(world, o[sl], d[sl], vis))
+        hits.append(W.intersect(world, o[sl], d[sl], vis, terrain=False))
         start += n
     hit = W.Hit(*(torch.cat([getattr(h, f) for h in hits]) for f in ("t", "normal", "mat", "seed", "anchor")))
+    hit = W.intersect_terrain(world, o, d, hit)  # the terrain needs no culling: all rays at once
     rgb = shade(world, hit, o, d, focal)
     depth = hit.t * dc[:, 2]
     n_cam = hit.normal @ R.T

@@ -3,7 +3,11 @@
 One camera model per channel with the calibrated nuScenes intrinsics held fixed
 (PINHOLE, never refined), SIFT features, image pairs chosen from the planar
 nuScenes poses (sequential within a channel + spatial neighbours across
-channels, never exhaustive), incremental mapping, largest model kept.
+channels, never exhaustive), incremental mapping with the planar camera centres
+as robust position priors in bundle adjustment (σ 3 cm in xy, 20 cm in z), largest
+model kept. Without the priors the six per-channel chains, linked only by the
+narrow overlap of neighbouring cameras, bend against each other by ~1° on the
+embedded world; with them the model's internal rotation error drops to ~0.2°.
 
 Pixel convention: the project (SPEC §1) puts the centre of the top-left pixel at
 (0, 0); COLMAP puts it at (0.5, 0.5). The only place this matters here is the

@@ -498,42 +498,46 @@ def cull_frustum(world: World, origin: np.ndarray, corner_dirs: np.ndarray,
     normals *= np.where(normals @ axis < 0, -1.0, 1.0)[:, None]
     normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-300)
     slack = 1e-6
-    p = world.prims
-    out = {}
+    box_c, box_ctr, box_r, cyl_c, cyl_ctr, cyl_r = _cull_bounds(world.prims)
+    s = world.prims.sph
+    plane_off = normals @ origin  # a point X is outside side i when normals[i] · X < plane_off[i]
 
-    def boxes_out(lo, hi):
-        c = _box_corners(lo, hi) - origin  # (N, 8, 3)
-        return ((c @ normals.T) < -slack).all(1).any(-1)
+    def keep(corners, centres, radii):
+        outside = ((corners @ normals.T) < plane_off - slack).all(1).any(-1)
+        far = np.linalg.norm(centres - origin, axis=-1) - radii >= max_dist
+        return np.nonzero(~(outside | far))[0]
 
-    def far(centres, radii):
-        return np.linalg.norm(centres - origin, axis=-1) - radii >= max_dist
+    sd = s[:, :3] @ normals.T - plane_off  # (N, 4) signed distances of the sphere centres
+    sph = np.nonzero(~((sd < -s[:, 3:4] - slack).any(-1)
+                       | (np.linalg.norm(s[:, :3] - origin, axis=-1) - s[:, 3] >= max_dist)))[0]
+    return {"box": keep(box_c, box_ctr, box_r), "cyl": keep(cyl_c, cyl_ctr, cyl_r), "sph": sph}
 
-    lo, hi = p.box_lo, p.box_hi
-    out["box"] = np.nonzero(~(boxes_out(lo, hi) | far((lo + hi) / 2, np.linalg.norm(hi - lo, axis=-1) / 2)))[0]
-    c = p.cyl
-    if len(c):
+
+def _cull_bounds(p: Primitives):
+    """Corners, bounding-sphere centres and radii of the boxes and cylinders (cached per Primitives)."""
+    key = (len(p.box_lo), len(p.cyl))
+    cached = p.__dict__.get("_cull_bounds")
+    if cached is None or cached[0] != key:
+        c = p.cyl.reshape(-1, 5)
         clo = np.stack([c[:, 0] - c[:, 2], c[:, 1] - c[:, 2], c[:, 3]], -1)
         chi = np.stack([c[:, 0] + c[:, 2], c[:, 1] + c[:, 2], c[:, 4]], -1)
-        ctr = np.stack([c[:, 0], c[:, 1], (c[:, 3] + c[:, 4]) / 2], -1)
-        out["cyl"] = np.nonzero(~(boxes_out(clo, chi) | far(ctr, np.hypot(c[:, 2], (c[:, 4] - c[:, 3]) / 2))))[0]
-    else:
-        out["cyl"] = np.zeros(0, np.int64)
-    s = p.sph
-    if len(s):
-        sd = (s[:, :3] - origin) @ normals.T  # (N, 4) signed distances of the centres
-        out["sph"] = np.nonzero(~((sd < -s[:, 3:4] - slack).any(-1) | far(s[:, :3], s[:, 3])))[0]
-    else:
-        out["sph"] = np.zeros(0, np.int64)
-    return out
+        bounds = (_box_corners(p.box_lo, p.box_hi), (p.box_lo + p.box_hi) / 2,
+                  np.linalg.norm(p.box_hi - p.box_lo, axis=-1) / 2,
+                  _box_corners(clo, chi), np.stack([c[:, 0], c[:, 1], (c[:, 3] + c[:, 4]) / 2], -1),
+                  np.hypot(c[:, 2], (c[:, 4] - c[:, 3]) / 2))
+        cached = (key, bounds)
+        p.__dict__["_cull_bounds"] = cached
+    return cached[1]
 
 
 def intersect(world: World, o: torch.Tensor, d: torch.Tensor, visible: dict[str, np.ndarray] | None = None,
-              t_max: float = 400.0, march_steps: int = 10, refine_steps: int = 8, box_group: int = 16) -> Hit:
+              t_max: float = 400.0, march_steps: int = 10, refine_steps: int = 8, box_group: int = 16,
+              terrain: bool = True) -> Hit:
     """First hit of rays o + t d (R,3) float64 (unit d) with the world.
 
-    Objects first (their nearest hit bounds the terrain search), then the terrain on
-    the downward rays that can still reach it: march to bracket the first crossing of
-    z(t) = h(x(t), y(t)), then Illinois regula falsi (converges to ~1e-9 m)."""
+    Objects first (their nearest hit bounds the terrain search), then, unless
+    `terrain=False`, the terrain on the downward rays that can still reach it
+    (`intersect_terrain`: the first crossing of z(t) = h(x(t), y(t)) to ~1e-11 m)."""
     R = o.shape[0]
     dev, f64 = o.device, o.dtype
     inf = torch.full((R,), math.inf, dtype=f64, device=dev)
@@ -621,6 +625,32 @@ def intersect(world: World, o: torch.Tensor, d: torch.Tensor, visible: dict[str,
         jj = _t(idx, j, torch.int64)[j]
         take(tbest, n, _t(p.sph_mat, j)[jj], _t(p.sph_seed, j)[jj], sj[:, :3])
 
+    far = best_t > t_max
+    best_t = torch.where(far, inf, best_t)
+    mat = torch.where(far, torch.full_like(mat, MAT_SKY), mat)
+    hit = Hit(best_t, normal, mat, seed, anchor)
+    return intersect_terrain(world, o, d, hit, t_max, march_steps, refine_steps) if terrain else hit
+
+
+def intersect_terrain(world: World, o: torch.Tensor, d: torch.Tensor, hit: Hit, t_max: float = 400.0,
+                      march_steps: int = 10, refine_steps: int = 8) -> Hit:
+    """`hit` (objects only) with the terrain added where it is nearer.
+
+    The terrain needs no culling, so a renderer intersects it once for all rays of an
+    image after the per-tile object passes. Downward rays steeper than the terrain's
+    steepest slope cross it once in its height band: bracketed directly; grazing rays
+    march `march_steps` to bracket the first crossing; then safeguarded Newton."""
+    dev = o.device
+    best_t, normal, mat, seed, anchor = (x.clone() for x in (hit.t, hit.normal, hit.mat, hit.seed, hit.anchor))
+
+    def take(t_new, n_new, m_new, s_new, a_new, rows):
+        closer = t_new < best_t[rows]
+        best_t[rows] = torch.where(closer, t_new, best_t[rows])
+        normal[rows] = torch.where(closer[:, None], n_new, normal[rows])
+        mat[rows] = torch.where(closer, m_new, mat[rows])
+        seed[rows] = torch.where(closer, s_new, seed[rows])
+        anchor[rows] = torch.where(closer[:, None], a_new, anchor[rows])
+
     # terrain, on the downward rays that reach the terrain's height band before any object
     ter = world.terrain
     dz_all = d[:, 2]
@@ -689,11 +719,10 @@ def intersect(world: World, o: torch.Tensor, d: torch.Tensor, visible: dict[str,
         t_ground = torch.where(found, torch.where(g_lo.abs() < g_hi.abs(), lo_t, hi_t), _t(math.inf, t0))
         q = oo + t_ground.nan_to_num(0, 0, 0)[:, None] * dd
         m = torch.full((len(rows),), MAT_GROUND, dtype=torch.int64, device=dev)
-        take(t_ground, ter.normal(q[:, 0], q[:, 1]), m, torch.zeros_like(m), torch.zeros_like(q), rows)
+        _, (gx, gy) = ter.height_grad(q[:, 0], q[:, 1])
+        n = torch.stack([-gx, -gy, torch.ones_like(gx)], -1)
+        take(t_ground, n / n.norm(dim=-1, keepdim=True), m, torch.zeros_like(m), torch.zeros_like(q), rows)
 
-    far = best_t > t_max
-    best_t = torch.where(far, inf, best_t)
-    mat = torch.where(far, torch.full_like(mat, MAT_SKY), mat)
     return Hit(best_t, normal, mat, seed, anchor)
 
 

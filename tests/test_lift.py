@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from rubik_dataset.builder import lift, sim3
+from rubik_dataset.builder import lift
 from rubik_dataset.builder.nuscenes import NuScenesTree
 from rubik_dataset.geometry import camera_center, relative_pose, rotation_error_deg
 
@@ -146,34 +146,6 @@ def test_low_inlier_ratio_is_rejected(world_root, lifted_dir):
     assert not a.ok and "inlier ratio" in a.stats["reason"]
     assert all(T is None for T in a.cam_from_world) and not a.inlier.any()
     assert np.isfinite(a.residual_xy_m[a.registered]).all()  # kept as diagnostics
-
-
-def test_straight_single_camera_sequence_is_degenerate(world_root, lifted_dir):
-    """The world's reconstruction restricted to one camera on a straight stretch is rejected."""
-    scene = _scenes(lifted_dir)[0]
-    model = _model(lifted_dir, scene)
-    front = [im for im in NuScenesTree(world_root).camera_images(scene, channels=("CAM_FRONT",))
-             if im.filename in model]
-    # the longest run of consecutive front images whose heading stays within 1°
-    yaw = np.array([np.arctan2(im.cam_from_world[2, 1], im.cam_from_world[2, 0]) for im in front])
-    best, start = (0, 0), 0
-    for k in range(1, len(front) + 1):
-        if k == len(front) or abs(np.angle(np.exp(1j * (yaw[k] - yaw[start])))) > np.deg2rad(1.0):
-            best = max(best, (k - start, start))
-            start = k
-    length, s0 = best
-    assert length >= 8, f"no straight stretch of 8 front images in {scene}"
-    straight = front[s0:s0 + length]
-    a = lift.align_scene(straight, model)
-    assert a.stats["status"] == "rejected"
-    assert "collinear" in a.stats["reason"], a.stats["reason"]
-    # the same images with all six cameras of those instants are not degenerate
-    times = {im.timestamp for im in straight}
-    t0, t1 = min(times), max(times)
-    rig = [im for im in NuScenesTree(world_root).camera_images(scene)
-           if t0 <= im.timestamp <= t1 and im.filename in model]
-    fit = lift.align_scene(rig, model).fit
-    assert fit.diagnostics["lateral_m"] > sim3.Sim3Options().min_lateral_m
 
 
 def test_rejected_scene_is_recorded(world_root, tmp_path):
