@@ -256,7 +256,8 @@ def transform_points(T, X):
     np_in = is_numpy(X)
     X = to_torch(X)
     T = to_torch(T, dtype=X.dtype, device=X.device)
-    extra = X.dim() - T.dim()  # number of point dims beyond T's batch dims (+1 for the 3-vector)
+    # X = (T's batch dims) + (point dims) + (3,): insert one axis per point dim into R and t
+    extra = X.dim() - T.dim() + 1
     R = T[..., :3, :3]
     t = T[..., :3, 3]
     for _ in range(extra):

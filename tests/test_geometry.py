@@ -105,3 +105,21 @@ def test_normals_batched_torch_matches_numpy():
     Nt = g.normals_from_depth(torch.from_numpy(D), torch.from_numpy(K))
     assert isinstance(Nt, torch.Tensor) and Nt.shape == (2, H, W, 3)
     np.testing.assert_allclose(Nt[1].numpy(), g.normals_from_depth(D[1], K), atol=1e-12)
+
+
+def test_transform_points_broadcasts_batched_poses_over_points():
+    import numpy as np
+
+    from rubik_dataset.geometry import make_pose, quaternion_to_matrix, transform_points
+
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(4, 4))
+    T = make_pose(quaternion_to_matrix(q), rng.normal(size=(4, 3)))  # (N, 4, 4)
+    X = rng.normal(size=(4, 7, 3))                                   # (N, M, 3)
+    Y = transform_points(T, X)
+    expect = np.einsum("nij,nmj->nmi", T[:, :3, :3], X) + T[:, None, :3, 3]
+    assert Y.shape == (4, 7, 3)
+    np.testing.assert_allclose(Y, expect, atol=1e-12)
+    # one pose applied to a map of points
+    Ymap = transform_points(T[0], X.reshape(2, 14, 3))
+    np.testing.assert_allclose(Ymap.reshape(4 * 7, 3)[:7], expect[0], atol=1e-12)
