@@ -31,7 +31,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ..geometry import backproject, invert_pose
+from ..geometry import backproject, invert_pose, transform_points
 
 PIXEL_MARGIN = 0.5     # px, enlarges both the source frustum and the target cone
 DEPTH_MARGIN = 1e-4    # relative, widens [dmin, dmax]
@@ -90,9 +90,7 @@ def frustum_corners_world(K, cam_from_world, size, dmin, dmax, margin=PIXEL_MARG
     d = np.concatenate([np.repeat(near[:, None], 4, 1), np.repeat(far[:, None], 4, 1)], 1)  # (N,8)
     uv8 = np.tile(np.concatenate([uv, uv], 0), (n, 1, 1))
     X = backproject(d, K, uv8)  # (N,8,3) camera frame
-    # (geometry.transform_points does not broadcast a batch of poses over points: einsum)
-    world_from_cam = invert_pose(np.asarray(cam_from_world, np.float64))
-    return np.einsum("nij,nkj->nki", world_from_cam[:, :3, :3], X) + world_from_cam[:, None, :3, 3]
+    return transform_points(invert_pose(np.asarray(cam_from_world, np.float64)), X)
 
 
 def cone_halfspaces_world(K, cam_from_world, size, margin=PIXEL_MARGIN) -> tuple[np.ndarray, np.ndarray]:
