@@ -5,7 +5,9 @@ world position (multi-octave value noise, facade windows with per-window jitter,
 road markings, paving), so every camera sees the same surface texture, which is
 what SIFT/COLMAP need. Octaves finer than about two pixels are faded out
 (`footprint`), a cheap anti-aliasing that keeps distant texture stable between
-frames. Torch on CPU or CUDA; no per-pixel Python.
+frames; an octave is evaluated only on the pixels that still see it, and each
+material only on its own pixels. The lattice hash runs in int32 (bit-identical to
+the int64 formulation). Torch on CPU or CUDA; no per-pixel Python.
 """
 from __future__ import annotations
 
@@ -105,7 +107,7 @@ def fbm(x: Tensor, y: Tensor, seed, freq: float, octaves: int, footprint: Tensor
             idx = torch.nonzero(live)[:, 0]
             x, y, fade, half_inv_fp = x[idx], y[idx], fade[idx], half_inv_fp[idx]
             z = None if z is None else z[idx]
-            if not isinstance(seed, (int, float)):
+            if isinstance(seed, Tensor):
                 seed = seed[idx]
             sel = idx if sel is None else sel[idx]
         kseed = seed * 31 + k
@@ -404,8 +406,10 @@ def render_camera(world: W.World, K: np.ndarray, cam_from_world: np.ndarray, hei
                   device=None, tile: int = 64) -> Rendered:
     """Render one pinhole camera (true pose) into RGB, z-depth and camera-frame normals.
 
-    Rays are intersected per image tile against only the primitives inside the
-    tile's view cone (a few dozen instead of a few hundred), then shaded at once."""
+    Rays are intersected per image tile against only the objects inside the tile's
+    pyramid (`world.cull_frustum`: typically 3-20 boxes instead of ~60 for a
+    bounding-sphere cone), then against the terrain all at once, then shaded at once;
+    each texture layer is evaluated only on the pixels that show it."""
     o, d, dc = camera_rays(K, cam_from_world, height, width, device)
     R = torch.as_tensor(cam_from_world[:3, :3], dtype=torch.float64, device=d.device)
     centre = o[0].cpu().numpy()

@@ -8,7 +8,8 @@ objects are axis-aligned boxes (buildings, parked cars), vertical cylinders
 (poles, trunks) and spheres (tree crowns).
 
 World frame: z up, metres, all coordinates positive (like nuScenes' map frames).
-Ray intersection (`intersect`) is batched torch (float64), CPU or CUDA.
+Ray intersection (`intersect`, `intersect_terrain`) is batched torch (float64), CPU or
+CUDA; `cull_frustum` is the exact broad phase for the rays of an image tile.
 """
 from __future__ import annotations
 
@@ -662,14 +663,14 @@ def intersect_terrain(world: World, o: torch.Tensor, d: torch.Tensor, hit: Hit, 
         t0 = t0_all[rows]
         t1 = torch.minimum(((oo[:, 2] - ter.lo) / -dd[:, 2]), torch.minimum(best_t[rows], _t(t_max, t0)))
 
-        def g(t):
+        def g(t, oo, dd):  # height of the ray above the terrain at t
             q = oo + t[:, None] * dd
             return q[:, 2] - ter.height_grad(q[:, 0], q[:, 1], grad=False)[0]
 
         # Rays steeper than the terrain's steepest slope cross it exactly once in [t0, t1]
         # (g is strictly decreasing): bracket directly. Only grazing rays need the march.
-        ga = g(t0)
-        g1 = g(t1)
+        ga = g(t0, oo, dd)
+        g1 = g(t1, oo, dd)
         hyp = dd[:, :2].norm(dim=-1)
         mono = dd[:, 2] + ter.max_slope() * hyp * (1 + 1e-6) + 1e-12 < 0
         lo_t, hi_t, g_lo, g_hi = t0.clone(), t1.clone(), ga.clone(), g1.clone()
@@ -679,21 +680,19 @@ def intersect_terrain(world: World, o: torch.Tensor, d: torch.Tensor, hit: Hit, 
             s0, s1, ta, gs = t0[sub], t1[sub], t0[sub], ga[sub]
             lo_s, hi_s, glo_s, ghi_s = s0.clone(), s1.clone(), gs.clone(), torch.zeros_like(gs)
             fs = torch.zeros(len(sub), dtype=torch.bool, device=dev)
-            oo_all, dd_all = oo, dd
-            oo, dd = oo_all[sub], dd_all[sub]
+            os_, ds_ = oo[sub], dd[sub]
             for k in range(1, march_steps + 1):
                 tb = s0 + (s1 - s0) * (k / march_steps)
-                gb = g(tb)
+                gb = g(tb, os_, ds_)
                 new = (~fs) & (gs > 0) & (gb <= 0)
                 lo_s, hi_s = torch.where(new, ta, lo_s), torch.where(new, tb, hi_s)
                 glo_s, ghi_s = torch.where(new, gs, glo_s), torch.where(new, gb, ghi_s)
                 fs |= new
                 ta, gs = tb, gb
-            oo, dd = oo_all, dd_all
             lo_t[sub], hi_t[sub], g_lo[sub], g_hi[sub], found[sub] = lo_s, hi_s, glo_s, ghi_s, fs
         # Newton on the bracketed rays from the secant point of the bracket, falling back to
         # bisection whenever a step leaves the bracket (g is smooth and nearly linear along
-        # a ray: 3-4 steps reach rounding level); stops once every residual is below 1e-11 m
+        # a ray: 3-4 steps reach rounding level); a ray leaves once its residual is < 1e-11 m
         act = torch.nonzero(found)[:, 0]
         if len(act):
             oa, da = oo[act], dd[act]
@@ -701,21 +700,27 @@ def intersect_terrain(world: World, o: torch.Tensor, d: torch.Tensor, hit: Hit, 
             denom = gl - gh
             t = torch.where(denom > 0, (lt * -gh + ht * gl) / torch.where(denom > 0, denom, _t(1.0, denom)),
                             (lt + ht) / 2)
+            t_fin = t.clone()
+            live = torch.arange(len(act), device=dev)  # rays not yet converged
             for _ in range(refine_steps + 4):
                 q = oa + t[:, None] * da
                 hq, (gx, gy) = ter.height_grad(q[:, 0], q[:, 1])
                 gm = q[:, 2] - hq
+                t_fin[live] = t
+                todo = gm.abs() >= 1e-11
+                if not bool(todo.any()):
+                    break
                 pos = gm > 0
                 lt = torch.where(pos, t, lt)
                 ht = torch.where(pos, ht, t)
                 slope = da[:, 2] - gx * da[:, 0] - gy * da[:, 1]
                 tn = t - gm / torch.where(slope < 0, slope, _t(-1.0, slope))
                 ok = (slope < 0) & (tn >= lt) & (tn <= ht)
-                if float(gm.abs().max()) < 1e-11:
-                    break
                 t = torch.where(ok, tn, (lt + ht) / 2)
-            lo_t[act], hi_t[act] = t, t
-            g_lo[act], g_hi[act] = gm, gm
+                keep = torch.nonzero(todo)[:, 0]
+                live, oa, da, lt, ht, t = live[keep], oa[keep], da[keep], lt[keep], ht[keep], t[keep]
+            lo_t[act], hi_t[act] = t_fin, t_fin
+            g_lo[act], g_hi[act] = 0.0, 0.0
         t_ground = torch.where(found, torch.where(g_lo.abs() < g_hi.abs(), lo_t, hi_t), _t(math.inf, t0))
         q = oo + t_ground.nan_to_num(0, 0, 0)[:, None] * dd
         m = torch.full((len(rows),), MAT_GROUND, dtype=torch.int64, device=dev)
