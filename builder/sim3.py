@@ -50,7 +50,15 @@ class Sim3Options:
     lo_iterations: int = 4  # local optimisation rounds on the inliers of a new best model
     refine_iterations: int = 8  # final IRLS rounds
     huber_position_m: float = 0.25  # Huber scale of 3-D position residuals in the refinement
-    huber_rotation_deg: float = 1.0  # Huber scale of orientation residuals
+    # Huber scale of orientation residuals: wide, because per-frame pitch/roll on bumpy
+    # ground vary by a few degrees and only their plain mean is unbiased
+    huber_rotation_deg: float = 5.0
+    # "mean": heights fix only the vertical offset (mean camera height = mean mount height)
+    # and the tilt comes from positions in the ground plane and the camera orientations;
+    # "3d": heights enter the position term like x and y. nuScenes heights are the mount
+    # heights on a flat road, so over bumpy ground "3d" tilts the fit (see polish_sim3).
+    vertical: str = "mean"
+    polish_iterations: int = 6  # IRLS rounds of the "mean" refinement
     seed: int = 0
     # acceptance (degeneracy) checks
     min_inliers: int = 8
@@ -241,6 +249,59 @@ def _refine(a, b, M, inl, opts: Sim3Options, iterations: int):
     return s, R, t
 
 
+def polish_sim3(a, b, M, inl, s, R, t, o: Sim3Options):
+    """Refine (s, R, t) with heights constraining only the vertical offset.
+
+    Minimises, by IRLS with Huber weights, Σ wᵢ‖[s R aᵢ + t − bᵢ]_xy‖² + 2λ Σ vᵢ θᵢ²
+    (θᵢ the angle between R and image i's orientation estimate Mᵢ; 2θ² ≈ ‖R − Mᵢ‖²_F,
+    the closed-form fit's orientation term) subject to the mean height of the inliers
+    matching the mean mount height. Why: planar poses put every camera at its mount
+    height, so a 3-D position term makes the reconstructed trajectory flat and, over a
+    short bumpy stretch, tilts the whole scene by the slope of its height profile; the
+    orientations average the true pitch/roll instead. Local Gauss-Newton in (log s,
+    rotation vector, t) around the current fit, solved by scipy.optimize.least_squares.
+    """
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    A = a[inl].cpu().numpy()
+    B = b[inl].cpu().numpy()
+    Ms = M[inl].cpu().numpy() if M is not None else None
+    lam = o.rotation_weight_m2 if M is not None else 0.0
+    R0 = R.cpu().numpy()
+    x0 = np.concatenate([[math.log(float(s))], np.zeros(3), t.cpu().numpy()])
+    wp = np.ones(len(A))
+    wr = np.ones(len(A))
+
+    def unpack(x):
+        return math.exp(x[0]), R0 @ Rotation.from_rotvec(x[1:4]).as_matrix(), x[4:7]
+
+    def residuals(x):
+        sc, Rc, tc = unpack(x)
+        d = sc * A @ Rc.T + tc - B
+        parts = [(np.sqrt(wp)[:, None] * d[:, :2]).ravel(),
+                 # the mean height offset, weighted like all inliers together
+                 [np.sum(wp * d[:, 2]) / np.sqrt(wp.sum())]]
+        if Ms is not None:
+            rv = Rotation.from_matrix(np.einsum("nji,jk->nik", Ms, Rc)).as_rotvec()  # Mᵢᵀ R
+            parts.append((np.sqrt(2 * lam * wr)[:, None] * rv).ravel())
+        return np.concatenate(parts)
+
+    x = x0
+    for _ in range(o.polish_iterations):
+        x = least_squares(residuals, x, method="lm", xtol=1e-12, ftol=1e-12).x
+        sc, Rc, tc = unpack(x)
+        d = sc * A @ Rc.T + tc - B
+        wp = huber_weights(torch.from_numpy(np.linalg.norm(d[:, :2], axis=1)), o.huber_position_m).numpy()
+        if Ms is not None:
+            ang = np.rad2deg(np.linalg.norm(Rotation.from_matrix(np.einsum("nji,jk->nik", Ms, Rc)).as_rotvec(), axis=1))
+            wr = huber_weights(torch.from_numpy(ang), o.huber_rotation_deg).numpy()
+    sc, Rc, tc = unpack(x)
+    dev = a.device
+    return (torch.tensor(sc, dtype=_F64, device=dev), torch.from_numpy(Rc).to(dev, _F64),
+            torch.from_numpy(np.asarray(tc)).to(dev, _F64))
+
+
 def fit_sim3_robust(src, dst, rot_src=None, rot_dst=None, options: Sim3Options | None = None) -> Sim3Fit:
     """LO-RANSAC Sim(3) from src to dst centres with ground-plane residuals.
 
@@ -313,6 +374,12 @@ def fit_sim3_robust(src, dst, rot_src=None, rot_dst=None, options: Sim3Options |
         if int(inl.sum()) < m:
             break
         s, R, t = _refine(a, b, M, inl, o, iterations=o.refine_iterations)
+    if o.vertical == "mean":
+        inl = ground_residuals(s, R, t, a, b)[0] < thr
+        if int(inl.sum()) >= m and torch.isfinite(s):
+            s, R, t = polish_sim3(a, b, M, inl, s, R, t, o)
+    elif o.vertical != "3d":
+        raise ValueError(f"Sim3Options.vertical={o.vertical!r}: expected 'mean' or '3d'")
     rxy, r3 = ground_residuals(s, R, t, a, b)
     inl = rxy < thr
     rrot = rotation_residuals_deg(R, M) if M is not None else None

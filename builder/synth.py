@@ -57,7 +57,10 @@ REF_SIZE = (1600, 900)
 BAD_WEATHER_EVERY = 3  # scene i with i % 3 == 2 is rainy or at night (exercises the weather filter)
 
 # A tiny CI world: one scene, 320×180, about 2 s at 12 Hz around the first turn.
-TEST_PRESET = {"scenes": 1, "seed": 0, "width": 320, "height": 180, "duration": 2.0, "workers": 2}
+# Scale of the terrain's bumps (m): the true camera heights, pitch and roll deviate from
+# nuScenes' planar poses by about this much / 1-2 degrees.
+TERRAIN_AMPLITUDE_M = 0.15
+TEST_PRESET = {"scenes": 1, "seed": 0, "width": 480, "height": 270, "duration": 2.0, "workers": 2}
 
 
 # --------------------------------------------------------------------------- rig
@@ -124,11 +127,12 @@ def _weather(i: int) -> str:
 
 
 def plan_scene(i: int, seed: int, duration: float, fps: int, keyframe_hz: float,
-               weather: str | None = None, speed: float | None = None) -> ScenePlan:
+               weather: str | None = None, speed: float | None = None,
+               terrain_amplitude: float = TERRAIN_AMPLITUDE_M) -> ScenePlan:
     """Trajectory, timestamps and file names of scene i (no rendering)."""
     world_seed = seed * 1000 + i
     weather = weather or _weather(i)
-    world = W.make_world(world_seed, weather=weather)
+    world = W.make_world(world_seed, terrain_amplitude=terrain_amplitude, weather=weather)
     rng = np.random.default_rng(np.random.SeedSequence([world_seed, 0x74726A]))
     v = float(speed if speed is not None else rng.uniform(6.0, 9.0))
     if fps % keyframe_hz:
@@ -143,7 +147,8 @@ def plan_scene(i: int, seed: int, duration: float, fps: int, keyframe_hz: float,
     # Level the ground under the frames this scene drives: zero mean ego height and zero
     # mean pitch/roll, so that the planar ego poses are unbiased over the scene.
     s_all = s_start + v * (np.arange(n_frames) / fps)
-    world = W.make_world(world_seed, weather=weather, level_poses=world.route.pose(s_all))
+    world = W.make_world(world_seed, terrain_amplitude=terrain_amplitude, weather=weather,
+                         level_poses=world.route.pose(s_all))
     t0 = 1534567890000000 + (seed * 97 + i) * 3_600_000_000  # µs; scenes one hour apart
     when = _dt.datetime.fromtimestamp(t0 / 1e6, tz=_dt.timezone.utc)
     logfile = f"n000-{when:%Y-%m-%d-%H-%M-%S}+0000"
@@ -297,7 +302,8 @@ def _config_key(**kw) -> str:
 
 def main(out_dir, scenes: int = 2, seed: int = 0, width: int = 400, height: int = 225, *,
          duration: float = 6.0, fps: int = 12, keyframe_hz: float = 2.0, jpeg_quality: int = 92,
-         device: str | None = None, threads: int | None = None, workers: int = 1, progress: bool = True) -> Path:
+         device: str | None = None, threads: int | None = None, workers: int = 1, progress: bool = True,
+         terrain_amplitude: float = TERRAIN_AMPLITUDE_M) -> Path:
     """Write the embedded world as a nuScenes tree at `out_dir` and return `out_dir`.
 
     Scenes already rendered with the same settings (truth/progress/<scene>.json) are
@@ -316,21 +322,22 @@ def main(out_dir, scenes: int = 2, seed: int = 0, width: int = 400, height: int 
     torch.set_num_threads(int(threads or 1))
     try:
         return _main(out_dir, scenes, seed, width, height, duration, fps, keyframe_hz, jpeg_quality, device,
-                     threads or 1, workers, progress)
+                     threads or 1, workers, progress, terrain_amplitude)
     finally:
         torch.set_num_threads(previous_threads)
 
 
 def _main(out_dir, scenes, seed, width, height, duration, fps, keyframe_hz, jpeg_quality, device, threads,
-          workers, progress) -> Path:
+          workers, progress, terrain_amplitude) -> Path:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     root = Path(out_dir)
     root.mkdir(parents=True, exist_ok=True)
     key = _config_key(seed=seed, width=width, height=height, duration=duration, fps=fps,
-                      keyframe_hz=keyframe_hz, jpeg_quality=jpeg_quality, format=1)
-    plans = [plan_scene(i, seed, duration, fps, keyframe_hz) for i in range(scenes)]
+                      keyframe_hz=keyframe_hz, jpeg_quality=jpeg_quality, terrain=terrain_amplitude, format=1)
+    plans = [plan_scene(i, seed, duration, fps, keyframe_hz, terrain_amplitude=terrain_amplitude)
+             for i in range(scenes)]
     truth = root / "truth"
     (truth / "progress").mkdir(parents=True, exist_ok=True)
     (root / "maps").mkdir(exist_ok=True)
@@ -394,13 +401,16 @@ def configure_cli(parser) -> None:
     parser.add_argument("--device", default=None, help="torch device for rendering (cpu, cuda)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads per process (default 1)")
     parser.add_argument("--workers", type=int, default=1, help="rendering processes (default 1)")
+    parser.add_argument("--terrain-amplitude", type=float, default=TERRAIN_AMPLITUDE_M,
+                        help=f"scale of the ground's bumps in metres (default {TERRAIN_AMPLITUDE_M}); "
+                             "0 gives flat ground, where planar poses are exact")
 
 
 def run_cli(args) -> int:
     try:
         root = main(args.out, scenes=args.scenes, seed=args.seed, width=args.width, height=args.height,
                     duration=args.duration, fps=args.fps, keyframe_hz=args.keyframe_hz, device=args.device,
-                    threads=args.threads, workers=args.workers)
+                    threads=args.threads, workers=args.workers, terrain_amplitude=args.terrain_amplitude)
     except ValueError as e:
         raise RubikError(str(e)) from e
     print(f"wrote {root} ({VERSION}, truth in {root / 'truth'})")

@@ -14,6 +14,8 @@ from contextlib import contextmanager
 from pathlib import Path
 
 DEMO_METHODS = ("sift", "oracle")
+# Small enough for ~10 minutes on 2 cores: 2 scenes × 3 s × 12 Hz × 6 cameras = 432 images.
+DEMO_WORLD = dict(width=400, height=225, duration=3.0, workers=2)
 
 
 @contextmanager
@@ -25,6 +27,15 @@ def _stage(name: str, timings: dict):
     print(f"--- {name}: {timings[name]:.1f} s", flush=True)
 
 
+def _illustrative_pair(release: Path) -> str:
+    """A pair whose overlay shows all three labels well: overlap closest to 50 %."""
+    from .loaders.hf import read_pairs
+
+    t = read_pairs(release, columns=["pair_id", "overlap_pct"]).to_pydict()
+    best = min(range(len(t["pair_id"])), key=lambda i: abs((t["overlap_pct"][i] or 0.0) - 50.0))
+    return t["pair_id"][best]
+
+
 def main(out: Path, scenes: int = 2, seed: int = 0, width: int | None = None, height: int | None = None,
          methods=DEMO_METHODS, pairs_per_box: int | None = None) -> dict:
     from .builder import build, synth
@@ -34,7 +45,7 @@ def main(out: Path, scenes: int = 2, seed: int = 0, width: int | None = None, he
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
-    world_kw = {k: v for k, v in dict(width=width, height=height).items() if v is not None}
+    world_kw = {**DEMO_WORLD, **{k: v for k, v in dict(width=width, height=height).items() if v is not None}}
 
     with _stage("synth: embedded world in nuScenes layout", timings):
         world = synth.main(out / "world", scenes=scenes, seed=seed, **world_kw)
@@ -50,7 +61,10 @@ def main(out: Path, scenes: int = 2, seed: int = 0, width: int | None = None, he
     with _stage("report: tables and figures", timings):
         report_dir = report.main(results, out / "report")
     with _stage("show: a pair with its co-visibility overlay", timings):
-        pair_png = show.main(release, world, out / "figures" / "pair.png", index=None)
+        pair_png = out / "figures" / "pair.png"
+        pair_png.parent.mkdir(parents=True, exist_ok=True)
+        fig = show.render_pair(release, world, pair_id=_illustrative_pair(release))
+        fig.savefig(pair_png, dpi=110)
 
     total = sum(timings.values())
     print("\n=== RUBIK demo finished ===")
@@ -78,8 +92,8 @@ def configure_cli(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("demo"), help="output folder (default: demo/)")
     p.add_argument("--scenes", type=int, default=2, help="number of embedded-world scenes (default: 2)")
     p.add_argument("--seed", type=int, default=0, help="world seed (default: 0)")
-    p.add_argument("--width", type=int, default=None, help="image width (default: the world generator's)")
-    p.add_argument("--height", type=int, default=None, help="image height")
+    p.add_argument("--width", type=int, default=None, help=f"image width (default: {DEMO_WORLD['width']})")
+    p.add_argument("--height", type=int, default=None, help=f"image height (default: {DEMO_WORLD['height']})")
     p.add_argument("--pairs-per-box", type=int, default=None, help="pairs sampled per box (default: the demo config's)")
     p.add_argument("--methods", nargs="+", default=list(DEMO_METHODS), help="matchers to evaluate (default: sift oracle)")
 

@@ -70,10 +70,10 @@ def test_lifted_poses_match_truth_and_beat_planar(world_root, lifted_dir):
               f"centre error lifted {ctr_l:.3f} m vs planar {ctr_p:.3f} m\n"
               f"  relative (all pairs): rotation lifted {rrot_l:.3f}° vs planar {rrot_p:.3f}°, "
               f"translation lifted {rt_l:.3f} m vs planar {rt_p:.3f} m")
-        # Absolute poses carry the mean ground slope of the short clip, which planar poses cannot
-        # reveal; relative poses (what RUBIK uses) do not.
-        assert ctr_l < 0.1 and ctr_l < ctr_p and rot_l < rot_p
-        assert rrot_l < 0.3 and rrot_l < rrot_p / 2.5 and rt_l < 0.1
+        # the targets, and clearly better than the planar poses (by terrain height, pitch, roll)
+        assert rot_l < 0.2 and ctr_l < 0.1
+        assert rot_l < rot_p / 2 and ctr_l < ctr_p / 2
+        assert rrot_l < 0.2 and rrot_l < rrot_p / 2.5 and rt_l < 0.1
 
 
 def test_cache_is_reused(world_root, lifted_dir):

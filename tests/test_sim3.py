@@ -171,3 +171,40 @@ def test_batched_fit_on_cuda_matches_cpu():
     cpu = sim3.fit_sim3(a, b)
     gpu = sim3.fit_sim3(a.cuda(), b.cuda())
     assert all(torch.allclose(x, y.cpu(), atol=1e-8) for x, y in zip(cpu, gpu))
+
+
+def test_vertical_mean_is_not_tilted_by_bumpy_ground():
+    """Planar targets put every camera at its mount height; over a bumpy stretch a 3-D
+    position term tilts the fit by the slope of the height profile, the 'mean' refinement
+    takes the tilt from the orientations and heights only for the vertical offset."""
+    import numpy as np
+
+    from rubik_dataset.builder import sim3
+    from rubik_dataset.geometry import quaternion_to_matrix, rotation_error_deg, yaw_rotation
+
+    x = np.linspace(0.0, 15.0, 40)
+    h = 0.1 * np.sin(2 * np.pi * x / 15.0) + 0.02 * np.sin(2 * np.pi * x / 5.0)  # zero-mean slope, <= 4 deg
+    pitch = np.arctan(np.gradient(h, x))
+    world_true, world_flat, R_true, R_flat = [], [], [], []
+    base = np.array([[0, -1, 0], [0, 0, -1], [1, 0, 0]], float)  # cam_from_ego of a forward camera
+    for lateral in (-0.6, 0.6):
+        for xi, hi, pi in zip(x, h, pitch):
+            ego_true = yaw_rotation(0.0) @ np.array([[np.cos(pi), 0, -np.sin(pi)], [0, 1, 0], [np.sin(pi), 0, np.cos(pi)]])
+            world_true.append([xi, lateral, 1.5 + hi])
+            world_flat.append([xi, lateral, 1.5])
+            R_true.append(base @ ego_true.T)  # cam_from_world
+            R_flat.append(base)
+    world_true, world_flat = np.array(world_true), np.array(world_flat)
+    R_true, R_flat = np.array(R_true), np.array(R_flat)
+    # the reconstruction: the true scene in an arbitrary similarity frame
+    s0, R0, t0 = 0.37, quaternion_to_matrix(np.array([0.9, 0.2, -0.3, 0.1])), np.array([3.0, -1.0, 2.0])
+    src = (world_true - t0) @ R0 / s0  # world = s0 R0 src + t0
+    rot_src = R_true @ R0             # cam_from_src
+
+    errors = {}
+    for vertical in ("mean", "3d"):
+        fit = sim3.fit_sim3_robust(src, world_flat, rot_src, R_flat, sim3.Sim3Options(vertical=vertical))
+        assert fit.ok, fit.reason
+        errors[vertical] = float(rotation_error_deg(fit.R, R0))
+    assert errors["mean"] < 0.1, errors
+    assert errors["3d"] > 2 * errors["mean"], errors
