@@ -531,6 +531,15 @@ def _cull_bounds(p: Primitives):
     return cached[1]
 
 
+
+def _keep_closer(best, rows, new) -> None:
+    """In place: where a new hit distance is smaller, take the new (t, normal, material,
+    seed, anchor) of those `rows`; `best` and `new` are such 5-tuples of tensors."""
+    closer = new[0] < best[0][rows]
+    for b, n in zip(best, new):
+        mask = closer[:, None] if b.dim() == 2 else closer
+        b[rows] = torch.where(mask, n, b[rows])
+
 def intersect(world: World, o: torch.Tensor, d: torch.Tensor, visible: dict[str, np.ndarray] | None = None,
               t_max: float = 400.0, march_steps: int = 10, refine_steps: int = 8, box_group: int = 16,
               terrain: bool = True) -> Hit:
@@ -552,15 +561,8 @@ def intersect(world: World, o: torch.Tensor, d: torch.Tensor, visible: dict[str,
     vis = visible or {"box": np.arange(len(p.box_lo)), "cyl": np.arange(len(p.cyl)), "sph": np.arange(len(p.sph))}
 
     def take(t_new, n_new, m_new, s_new, a_new, rows=None):
-        nonlocal best_t, normal, mat, seed, anchor
-        if rows is None:
-            rows = slice(None)
-        closer = t_new < best_t[rows]
-        best_t[rows] = torch.where(closer, t_new, best_t[rows])
-        normal[rows] = torch.where(closer[:, None], n_new, normal[rows])
-        mat[rows] = torch.where(closer, m_new, mat[rows])
-        seed[rows] = torch.where(closer, s_new, seed[rows])
-        anchor[rows] = torch.where(closer[:, None], a_new, anchor[rows])
+        _keep_closer((best_t, normal, mat, seed, anchor), slice(None) if rows is None else rows,
+                     (t_new, n_new, m_new, s_new, a_new))
 
     eps = 1e-6
     # boxes, nearest first in groups: a ray already hit closer than the next group's
@@ -645,12 +647,7 @@ def intersect_terrain(world: World, o: torch.Tensor, d: torch.Tensor, hit: Hit, 
     best_t, normal, mat, seed, anchor = (x.clone() for x in (hit.t, hit.normal, hit.mat, hit.seed, hit.anchor))
 
     def take(t_new, n_new, m_new, s_new, a_new, rows):
-        closer = t_new < best_t[rows]
-        best_t[rows] = torch.where(closer, t_new, best_t[rows])
-        normal[rows] = torch.where(closer[:, None], n_new, normal[rows])
-        mat[rows] = torch.where(closer, m_new, mat[rows])
-        seed[rows] = torch.where(closer, s_new, seed[rows])
-        anchor[rows] = torch.where(closer[:, None], a_new, anchor[rows])
+        _keep_closer((best_t, normal, mat, seed, anchor), rows, (t_new, n_new, m_new, s_new, a_new))
 
     # terrain, on the downward rays that reach the terrain's height band before any object
     ter = world.terrain
