@@ -144,12 +144,15 @@ def encode_labels_png(labels: np.ndarray) -> dict:
 
 def decode_labels_png(value) -> np.ndarray:
     """HF Image struct value, PNG bytes or a PIL image -> uint8 H×W array."""
-    from PIL import Image
-
     if isinstance(value, dict):
         value = value["bytes"]
-    if isinstance(value, (bytes, bytearray)):
-        value = Image.open(io.BytesIO(value))
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        import cv2  # ~10× less per-call overhead than PIL on small label maps (data loaders)
+
+        labels = cv2.imdecode(np.frombuffer(value, np.uint8), cv2.IMREAD_UNCHANGED)
+        if labels is None or labels.ndim != 2 or labels.dtype != np.uint8:
+            raise ValueError("label map is not a single-channel 8-bit PNG")
+        return labels
     return np.asarray(value, dtype=np.uint8)
 
 
