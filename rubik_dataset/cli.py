@@ -35,7 +35,7 @@ EPILOG = textwrap.dedent(
     """\
     typical session on the embedded world:
       rubik synth  --out data/world --scenes 2
-      rubik build  --root data/world --out releases/rubik-synth --depth truth
+      rubik build  --root data/world --out releases/rubik-synth --scenes all --depth truth
       rubik eval   --release releases/rubik-synth --images data/world --method sift --out results/sift.parquet
       rubik report results/*.parquet --out report
       rubik show   releases/rubik-synth --images data/world --index 0 --out pair.png

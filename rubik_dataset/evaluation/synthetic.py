@@ -88,18 +88,7 @@ def raycast_depth(K: np.ndarray, cam_from_cam1: np.ndarray, size: tuple[int, int
     """Exact z-depth of the first plane hit by each pixel's ray (NaN where none)."""
     w, h = size
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], -1)  # z = 1
-    R, t = cam_from_cam1[:3, :3], cam_from_cam1[:3, 3]
-    best = np.full((h, w), np.inf)
-    for n1, d1 in planes:
-        # plane in this camera: n = R n1, n·X = d1 + n·t
-        n = R @ n1
-        d = d1 + n @ t
-        denom = rays @ n
-        with np.errstate(divide="ignore", invalid="ignore"):
-            lam = d / denom
-        lam = np.where((denom != 0) & (lam > 0), lam, np.inf)
-        best = np.minimum(best, lam)
+    best = raycast_depth_points(K, cam_from_cam1, np.stack([u.ravel(), v.ravel()], 1), planes).reshape(h, w)
     return np.where(np.isfinite(best), best, np.nan)
 
 
@@ -131,10 +120,12 @@ def street_problem(n: int = 500, noise_px: float = 0.0, outliers: float = 0.0, s
 
 
 def raycast_depth_points(K, cam_from_cam1, uv, planes=STREET_PLANES) -> np.ndarray:
+    """z-depth of the first plane hit by the rays of pixels uv (N,2); inf where none."""
     rays = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(uv))], 1)
     R, t = cam_from_cam1[:3, :3], cam_from_cam1[:3, 3]
     best = np.full(len(uv), np.inf)
     for n1, d1 in planes:
+        # plane in this camera: n = R n1, n·X = d1 + n·t
         nn = R @ n1
         d = d1 + nn @ t
         denom = rays @ nn
