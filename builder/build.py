@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import resource
 import sys
@@ -30,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import __version__, schema
+from ..caching import config_key
 from ..errors import RubikError
 
 PAIRS_FORMAT = 1   # bump when the candidate files change meaning
@@ -84,7 +84,7 @@ DEMO_CONFIG = dict(split=None, scenes="all", depth="truth", resolution=(200, 113
 
 
 def stage_key(obj) -> str:
-    return hashlib.sha1(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
+    return config_key(obj)
 
 
 def _device(name: str) -> str:

@@ -22,6 +22,7 @@ Providers (`make_provider(name, conf, root)`):
 """
 from __future__ import annotations
 
+import abc
 import copy
 import hashlib
 import json
@@ -301,7 +302,7 @@ def _canonical(obj) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
 
 
-class DepthProvider:
+class DepthProvider(abc.ABC):
     """Base class. Subclasses set `name`, `default_conf` and implement `predict_depth`.
 
     `conf` is merged over `default_conf` (unknown keys are an error: a typo must
@@ -331,10 +332,10 @@ class DepthProvider:
         """The configuration that determines the output (what the cache key hashes)."""
         return {k: v for k, v in self.conf.items() if k not in self.runtime_keys}
 
+    @abc.abstractmethod
     def predict_depth(self, requests: list[ImageRequest], resolution, reference: torch.Tensor | None = None
                       ) -> torch.Tensor:
         """(B, h, w) float32 metric depth at the working resolution, NaN = unknown."""
-        raise NotImplementedError
 
     def predict_depth_partial(self, requests: list[ImageRequest], resolution, reference: torch.Tensor | None = None
                               ) -> tuple[torch.Tensor, list[str | None]]:

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -35,6 +34,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from rubik_dataset.errors import InputDataError, RubikError
+from rubik_dataset.caching import config_key
 from rubik_dataset.geometry import camera_center
 from rubik_dataset.schema import MAT3, MAT4, matrix
 
@@ -103,7 +103,7 @@ class LiftConfig:
         d = self.to_dict()
         d["sfm"] = {k: v for k, v in d["sfm"].items() if k not in self._UNKEYED}
         d["format"] = LIFT_FORMAT
-        return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
+        return config_key(d)
 
 
 def _resolve_conf(conf) -> LiftConfig:

@@ -17,7 +17,6 @@ same inputs and config -> byte-identical files.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -30,6 +29,7 @@ import pyarrow.parquet as pq
 from .. import schema
 from ..errors import RubikError
 from ..geometry import relative_pose
+from ..schema import sha256_file
 
 PAIRS_PER_SHARD = 5000
 IMAGES_PER_SHARD = 50000
@@ -56,14 +56,6 @@ def write_sharded(table: pa.Table, folder: Path, split: str, rows_per_shard: int
         write_parquet(table.slice(k * rows_per_shard, rows_per_shard), p)
         paths.append(p)
     return paths
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 # --------------------------------------------------------------------------- tables

@@ -172,6 +172,17 @@ def _camera_groups(images: Sequence[SfmImage]) -> dict[tuple, list[int]]:
     return groups
 
 
+
+def model_poses(rec) -> dict[str, np.ndarray]:
+    """image name -> 4×4 cam_from_model of every posed image of a pycolmap Reconstruction."""
+    poses = {}
+    for image in rec.images.values():
+        if image.has_pose:
+            T = np.eye(4)
+            T[:3] = image.cam_from_world().matrix()
+            poses[image.name] = T
+    return poses
+
 def reconstruct(image_root: str | Path, images: Sequence[SfmImage], work_dir: str | Path,
                 opts: SfmOptions | None = None) -> SfmResult:
     """Run the SfM of `images` (paths relative to `image_root`) in `work_dir` (recreated).
@@ -260,13 +271,7 @@ def reconstruct(image_root: str | Path, images: Sequence[SfmImage], work_dir: st
     if not models:
         return SfmResult({}, None, float("nan"), 0, 0, len(pairs), n_verified, timings)
     rec = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
-    poses = {}
-    for image in rec.images.values():
-        if image.has_pose:
-            T = np.eye(4)
-            T[:3] = image.cam_from_world().matrix()
-            poses[image.name] = T
-    return SfmResult(poses, rec, float(rec.compute_mean_reprojection_error()), int(rec.num_points3D()),
+    return SfmResult(model_poses(rec), rec, float(rec.compute_mean_reprojection_error()), int(rec.num_points3D()),
                      len(models), len(pairs), n_verified, timings)
 
 

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from rubik_dataset import geometry as G
+from rubik_dataset.caching import config_key
 from rubik_dataset.errors import RubikError
 
 from . import world as W
@@ -297,7 +298,7 @@ def _render_jobs(world, jobs, root, width, height, jpeg_quality, device, threads
 
 # --------------------------------------------------------------------------- main
 def _config_key(**kw) -> str:
-    return hashlib.sha1(json.dumps(kw, sort_keys=True).encode()).hexdigest()[:16]
+    return config_key(kw, length=16)
 
 
 def main(out_dir, scenes: int = 2, seed: int = 0, width: int = 400, height: int = 225, *,

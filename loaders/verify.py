@@ -25,6 +25,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..errors import ReleaseError
+from ..schema import sha256_file
 from ..schema import (BOXES_FILE, CONFIG_COLUMNS, MANIFEST_FILE, PAIRS_CONFIG, SUPPORTED_FORMAT_VERSIONS,
                       arrow_schema, make_pair_id)
 
@@ -144,14 +145,6 @@ def read_boxes_json(release_dir) -> list[dict]:
     merged = [{**e, **by_box.get(e.get("box"), {})} for e in data]
     known = {e.get("box") for e in data}
     return merged + [dict(e, _undeclared=True) for e in counts if e.get("box") not in known]
-
-
-def sha256_file(path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _release_files(release_dir: Path) -> list[str]:

@@ -125,6 +125,16 @@ def hf_features(config: str = PAIRS_CONFIG):
          for c in CONFIG_COLUMNS[config]})
 
 
+def sha256_file(path, chunk: int = 1 << 20) -> str:
+    """Checksum of a release file as listed in manifest.json (written by the builder,
+    checked by `rubik verify`)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
 def make_pair_id(image1: str, image2: str) -> str:
     """Stable pair id from the two image paths (order matters)."""
     return hashlib.sha1(f"{image1}|{image2}".encode()).hexdigest()[:16]

@@ -129,14 +129,9 @@ def _model(lifted_dir: Path, scene: str) -> dict[str, np.ndarray]:
     """filename -> cam_from_model of the kept COLMAP model."""
     import pycolmap
 
-    rec = pycolmap.Reconstruction(lifted_dir / scene / "colmap")
-    model = {}
-    for im in rec.images.values():
-        if im.has_pose:
-            T = np.eye(4)
-            T[:3] = im.cam_from_world().matrix()
-            model[im.name] = T
-    return model
+    from rubik_dataset.builder.sfm import model_poses
+
+    return model_poses(pycolmap.Reconstruction(lifted_dir / scene / "colmap"))
 
 
 def test_low_inlier_ratio_is_rejected(world_root, lifted_dir):
