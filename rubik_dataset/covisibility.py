@@ -24,14 +24,21 @@ is reduced algebraically to a handful of scalars:
 - The medians are exact without sorting everything: a per-pair histogram finds the
   bin(s) holding the middle rank(s); only the few values in those bins are sorted.
 
-On CPU the per-pixel kernel (including the histogram keys) is compiled with
-`torch.compile` into a single fused loop when a call is large enough to pay for it;
-everything falls back to the same eager code if compilation is unavailable
-(`RUBIK_COVIS_BACKEND=eager` forces it, `=compiled` forces compilation).
-The eager and compiled paths evaluate the same expressions.
+Backends (`RUBIK_COVIS_BACKEND=auto|native|compiled|eager`):
+
+- `native` (CPU default): `csrc/covisibility.cpp`, built on first use by
+  `rubik_dataset.native` and run on torch's thread budget. Same algebra in float64,
+  with early exit at the first failed test; per pixel it keeps only monotone keys of
+  the criteria (r², and sin²θ folded at 90°), so no square root or atan2 is taken per
+  pixel, and it takes exact medians from a per-pair histogram.
+- `compiled`: the torch kernel below through `torch.compile` (CPU fallback when no
+  C++ compiler is present and a call is large enough to pay for compiling).
+- `eager`: the same torch code, op by op; always used on CUDA.
+All backends give the same labels; criteria agree to float rounding.
 """
 from __future__ import annotations
 
+import ctypes
 import math
 import numbers
 import os
@@ -41,6 +48,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from . import native
 from .geometry import check_intrinsics, check_rigid, is_numpy, normals_from_depth, to_torch
 
 # label values (SPEC §2)
@@ -257,19 +265,75 @@ def _direction_kernel(d_src, d_dst, n_src, P, tau: float, sin_eps: float):
 
 
 # --------------------------------------------------------------------------- backends
-_BACKEND_ENV = "RUBIK_COVIS_BACKEND"  # auto | eager | compiled
+_BACKEND_ENV = "RUBIK_COVIS_BACKEND"  # auto | native | compiled | eager
 _COMPILE_MIN_PIXELS = 2_000_000  # below this, a call is too small to amortise a compile
 _compiled: dict = {}
 _compile_failed = False
+_native_warned = False
 
 
-def _use_compiled(device: torch.device, n_pixels: int) -> bool:
+def backend_for(device: torch.device, n_pixels: int, largest_image: int = 0) -> str:
+    """The backend of a call on `device` with `n_pixels` source pixels in all (and
+    `largest_image` pixels in its largest map): native, compiled or eager."""
+    global _native_warned
     mode = os.environ.get(_BACKEND_ENV, "auto").lower()
-    if mode not in ("auto", "eager", "compiled"):
-        raise ValueError(f"{_BACKEND_ENV}: expected auto, eager or compiled, got {mode!r}")
-    if mode == "eager" or _compile_failed or device.type != "cpu":
-        return False
-    return mode == "compiled" or n_pixels >= _COMPILE_MIN_PIXELS
+    if mode not in ("auto", "native", "compiled", "eager"):
+        raise ValueError(f"{_BACKEND_ENV}: expected auto, native, compiled or eager, got {mode!r}")
+    if device.type != "cpu" or mode == "eager":
+        return "eager"
+    if mode in ("auto", "native") and largest_image < 2**31:  # the kernel indexes a map with int32
+        try:
+            _native_lib()
+            return "native"
+        except native.NativeUnavailable as err:
+            if mode == "native":
+                raise RuntimeError(f"{_BACKEND_ENV}=native: the native kernel is unavailable: {err}") from err
+            if not _native_warned:
+                _native_warned = True
+                warnings.warn(f"rubik_dataset.covisibility: native kernel unavailable ({err}); using torch "
+                              f"(set {_BACKEND_ENV}=compiled or eager to silence)", RuntimeWarning)
+    if _compile_failed:
+        return "eager"
+    return "compiled" if mode == "compiled" or n_pixels >= _COMPILE_MIN_PIXELS else "eager"
+
+
+def _native_lib():
+    lib = native.load("covisibility")
+    if not getattr(lib, "_rubik_typed", False):
+        ptr, i64, f64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
+        for fn in (lib.rubik_pair_criteria_f32, lib.rubik_pair_criteria_f64):
+            fn.argtypes = [ptr] * 6 + [i64] * 6 + [f64] * 2 + [ptr] * 5
+            fn.restype = ctypes.c_int
+        lib._rubik_typed = True
+    return lib
+
+
+def _native_criteria(inp: _Inputs, P12, P21, n1, n2):
+    """Labels and criteria of all pairs with the native kernel (pairs split over threads).
+    Returns labels1 (B, H1, W1), labels2 (B, H2, W2) uint8, |C12| + |C21| (B,) int64,
+    scale ratio and angle (B,) float64."""
+    lib = _native_lib()
+    B, H1, W1 = inp.d1.shape
+    _, H2, W2 = inp.d2.shape
+    fn = lib.rubik_pair_criteria_f32 if inp.dtype == torch.float32 else lib.rubik_pair_criteria_f64
+    d1, d2 = inp.d1.contiguous(), inp.d2.contiguous()
+    n1 = None if n1 is None else n1.to(inp.dtype).contiguous()
+    n2 = None if n2 is None else n2.to(inp.dtype).contiguous()
+    P12, P21 = P12.double().contiguous(), P21.double().contiguous()
+    lab1 = torch.empty((B, H1, W1), dtype=torch.uint8)
+    lab2 = torch.empty((B, H2, W2), dtype=torch.uint8)
+    count = torch.empty(B, dtype=torch.int64)
+    scale, angle = torch.empty(B, dtype=torch.float64), torch.empty(B, dtype=torch.float64)
+    ptr = lambda x: None if x is None else x.data_ptr()
+    args = [ptr(x) for x in (d1, d2, n1, n2, P12, P21)]
+    outs = [ptr(x) for x in (lab1, lab2, count, scale, angle)]
+
+    def chunk(b0: int, b1: int) -> None:
+        if fn(*args, b0, b1, H1, W1, H2, W2, inp.tau, inp.sin_eps, *outs) != 0:
+            raise MemoryError(f"rubik_dataset.covisibility: no memory for the scratch of pairs {b0}..{b1 - 1}")
+
+    native.parallel_chunks(chunk, B)
+    return lab1, lab2, count, scale, angle
 
 
 def _run(fn, *args):
@@ -344,20 +408,25 @@ def _normals(inp: _Inputs, which: int):
     return n
 
 
-def _maps(inp: _Inputs):
-    """Run the per-pixel kernel in both directions; see `_direction_kernel` for the outputs."""
+def _compute(inp: _Inputs):
+    """Labels of both images and the criteria of every pair, on the chosen backend.
+    Returns labels1, labels2 (uint8), |C12| + |C21| (B,) int64, scale ratio, angle (B,) float64."""
     B, H1, W1 = inp.d1.shape
     _, H2, W2 = inp.d2.shape
     R, t = inp.T[:, :3, :3], inp.T[:, :3, 3]
     Rt = R.transpose(1, 2)
-    P12 = _direction_params(inp.K1, inp.K2, R, t).to(inp.dtype)
-    P21 = _direction_params(inp.K2, inp.K1, Rt, -(Rt @ t[..., None])[..., 0]).to(inp.dtype)
+    P12 = _direction_params(inp.K1, inp.K2, R, t)
+    P21 = _direction_params(inp.K2, inp.K1, Rt, -(Rt @ t[..., None])[..., 0])
     n1, n2 = _normals(inp, 1), _normals(inp, 2)
-    compiled = _use_compiled(inp.device, B * (H1 * W1 + H2 * W2))
-    kernel = (lambda *a: _run(_direction_kernel, *a)) if compiled else _direction_kernel
-    out1 = kernel(inp.d1, inp.d2, n1, P12, inp.tau, inp.sin_eps)
-    out2 = kernel(inp.d2, inp.d1, n2, P21, inp.tau, inp.sin_eps)
-    return out1, out2, compiled
+    backend = backend_for(inp.device, B * (H1 * W1 + H2 * W2), max(H1 * W1, H2 * W2))
+    if backend == "native":
+        return _native_criteria(inp, P12, P21, n1, n2)
+    kernel = (lambda *a: _run(_direction_kernel, *a)) if backend == "compiled" else _direction_kernel
+    l1, r1, a1, kr1, ka1 = kernel(inp.d1, inp.d2, n1, P12.to(inp.dtype), inp.tau, inp.sin_eps)
+    l2, r2, a2, kr2, ka2 = kernel(inp.d2, inp.d1, n2, P21.to(inp.dtype), inp.tau, inp.sin_eps)
+    scale, n_cov = _nanmedian_rows([(r1, kr1), (r2, kr2)], _NB_RATIO)  # over C12 ∪ C21; n_cov = |C12| + |C21|
+    angle, _ = _nanmedian_rows([(a1, ka1), (a2, ka2)], _NB_ANGLE)
+    return l1, l2, n_cov, scale, angle
 
 
 def _finish_labels(lab, inp: _Inputs, H: int, W: int):
@@ -377,7 +446,7 @@ def covisibility_maps(depth1, depth2, K1, K2, cam2_from_cam1, normals1=None, nor
     (B, 4, 4), x2 = R x1 + t; normals: (…, H, W, 3) unit, camera frame, facing the
     camera; computed from depth with `normals_from_depth` when not given."""
     inp = _prepare(depth1, depth2, K1, K2, cam2_from_cam1, normals1, normals2, tau, eps_deg)
-    (l1, *_), (l2, *_), _ = _maps(inp)
+    l1, l2, *_ = _compute(inp)
     return (_finish_labels(l1, inp, *inp.d1.shape[1:]), _finish_labels(l2, inp, *inp.d2.shape[1:]))
 
 
@@ -386,11 +455,9 @@ def pair_criteria(depth1, depth2, K1, K2, cam2_from_cam1, normals1=None, normals
     """Overlap (%), scale ratio and viewpoint angle (°) of each pair (SPEC §3), with
     the two co-visibility maps. Same inputs as `covisibility_maps`."""
     inp = _prepare(depth1, depth2, K1, K2, cam2_from_cam1, normals1, normals2, tau, eps_deg)
-    (l1, r1, a1, kr1, ka1), (l2, r2, a2, kr2, ka2), _ = _maps(inp)
+    l1, l2, n_cov, scale, angle = _compute(inp)
     B, H1, W1 = inp.d1.shape
     _, H2, W2 = inp.d2.shape
-    scale, n_cov = _nanmedian_rows([(r1, kr1), (r2, kr2)], _NB_RATIO)  # over C12 ∪ C21; n_cov = |C12| + |C21|
-    angle, _ = _nanmedian_rows([(a1, ka1), (a2, ka2)], _NB_ANGLE)
     overlap = n_cov.double() * (100.0 / (H1 * W1 + H2 * W2))
     if inp.batched:
         conv = (lambda x: x.cpu().numpy()) if inp.numpy else (lambda x: x)

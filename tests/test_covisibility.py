@@ -8,6 +8,7 @@ import pytest
 import torch
 
 from rubik_dataset import covisibility as cv
+from rubik_dataset import native
 from rubik_dataset.covisibility import COVISIBLE, INVALID, OCCLUDED, OUTSIDE, covisibility_maps, pair_criteria
 from rubik_dataset.geometry import invert_pose, make_pose
 
@@ -354,6 +355,138 @@ def test_compiled_backend_matches_eager(monkeypatch):
     torch.testing.assert_close(eager.overlap_pct, comp.overlap_pct)
     torch.testing.assert_close(eager.scale_ratio, comp.scale_ratio, rtol=1e-6, atol=0)
     torch.testing.assert_close(eager.viewpoint_deg, comp.viewpoint_deg, rtol=1e-5, atol=1e-6)
+
+
+def _backend_run(monkeypatch, backend, *args):
+    monkeypatch.setenv("RUBIK_COVIS_BACKEND", backend)
+    return pair_criteria(*args)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("with_normals", [True, False])
+def test_native_backend_matches_eager(monkeypatch, dtype, with_normals):
+    """The C++ kernel (CPU default) gives the torch path's labels and criteria, for
+    pairs of different sizes, intrinsics, NaN / negative depth and normals from depth."""
+    w2, h2 = 90, 40
+    K2 = np.array([[70.0, 0, 44.0], [0, 65.0, 20.5], [0, 0, 1]])
+    scenes = [_random_scene(s, K2, h2, w2) for s in (13, 14, 15)]
+    D1, D2, T, N1, N2 = (torch.from_numpy(np.stack(x)) for x in zip(*scenes))
+    D1[0, 10, 3:9] = float("nan")
+    D2[1, 20, :7] = -1.0
+    D1, D2, N1, N2 = D1.to(dtype), D2.to(dtype), N1.to(dtype), N2.to(dtype)
+    if not with_normals:
+        N1 = N2 = None
+    args = (D1, D2, torch.from_numpy(K), torch.from_numpy(K2), T, N1, N2)
+    eager = _backend_run(monkeypatch, "eager", *args)
+    nat = _backend_run(monkeypatch, "native", *args)
+    assert cv.backend_for(torch.device("cpu"), 1) == "native"
+    assert torch.equal(eager.labels1, nat.labels1) and torch.equal(eager.labels2, nat.labels2)
+    assert len(torch.unique(nat.labels1)) == 4
+    torch.testing.assert_close(eager.overlap_pct, nat.overlap_pct, rtol=0, atol=0)
+    rtol = 1e-6 if dtype == torch.float32 else 1e-12
+    torch.testing.assert_close(eager.scale_ratio, nat.scale_ratio, rtol=rtol, atol=0)
+    torch.testing.assert_close(eager.viewpoint_deg, nat.viewpoint_deg, rtol=10 * rtol, atol=1e-9)
+
+
+def test_native_medians_are_exact_on_ties_and_wide_spreads(monkeypatch):
+    """Pure rotation (every ratio exactly 1, every angle 0: one histogram bin holds all
+    values) and a wide-baseline pair, against the float64 SPEC transcription."""
+    T = pose_from_centre(rot_y(10.0), [0, 0, 0])
+    D1, D2, N1, N2 = plane_pair([0.1, 0, 1], 10.0, T)
+    monkeypatch.setenv("RUBIK_COVIS_BACKEND", "native")
+    crit = pair_criteria(D1, D2, K, K, T, N1, N2)
+    assert crit.scale_ratio == pytest.approx(1.0, abs=1e-12) and crit.viewpoint_deg == pytest.approx(0.0, abs=1e-5)
+    T = pose_from_centre(rot_y(-40.0), [3.0, 0.5, 4.0])
+    D1, D2, N1, N2 = plane_pair([0.3, 0.1, 1], 12.0, T)
+    ref = cv.reference_pair_criteria(D1, D2, K, K, T, N1, N2)
+    crit = pair_criteria(D1, D2, K, K, T, N1, N2)
+    assert ref[0] > 5 and (crit.labels1 == ref[3]).all() and (crit.labels2 == ref[4]).all()
+    assert crit.scale_ratio == pytest.approx(ref[1], rel=1e-12)
+    assert crit.viewpoint_deg == pytest.approx(ref[2], rel=1e-10)
+
+
+def test_native_threads_do_not_change_results(monkeypatch):
+    scenes = [_random_scene(s) for s in range(16, 23)]
+    D1, D2, T, N1, N2 = (torch.from_numpy(np.stack(x)).float() for x in zip(*scenes))
+    args = (D1, D2, torch.from_numpy(K), torch.from_numpy(K), T.double(), N1, N2)
+    monkeypatch.setenv("RUBIK_COVIS_BACKEND", "native")
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = pair_criteria(*args)
+        torch.set_num_threads(3)
+        three = pair_criteria(*args)
+    finally:
+        torch.set_num_threads(threads)
+    for f in ("labels1", "labels2", "overlap_pct", "scale_ratio", "viewpoint_deg"):
+        assert torch.equal(getattr(one, f), getattr(three, f)), f
+
+
+def _in_forked_child(args):
+    # as a DataLoader worker does (torch's OpenMP pool does not survive a fork)
+    torch.set_num_threads(1)
+    chunks = []
+    native.parallel_chunks(lambda a, b: chunks.append((a, b)), 8, threads=2)
+    return sorted(chunks), pair_criteria(*args).scale_ratio
+
+
+def test_native_runs_in_forked_workers(monkeypatch):
+    """A fork after the parent used the native thread pool: the child gets a fresh pool."""
+    import multiprocessing as mp
+
+    scenes = [_random_scene(s) for s in (23, 24, 25)]
+    D1, D2, T, N1, N2 = (torch.from_numpy(np.stack(x)) for x in zip(*scenes))
+    args = (D1, D2, torch.from_numpy(K), torch.from_numpy(K), T, N1, N2)
+    monkeypatch.setenv("RUBIK_COVIS_BACKEND", "native")
+    parent = pair_criteria(*args).scale_ratio
+    native.parallel_chunks(lambda a, b: None, 8, threads=2)
+    with mp.get_context("fork").Pool(1) as pool:
+        chunks, child = pool.apply_async(_in_forked_child, (args,)).get(timeout=120)
+    assert chunks == [(i, i + 1) for i in range(8)]
+    assert torch.equal(parent, child)
+
+
+def test_without_native_kernel_falls_back_with_a_warning(monkeypatch):
+    def unavailable(name):
+        raise native.NativeUnavailable("no C++ compiler found (set $CXX, or install g++)")
+
+    monkeypatch.setattr(native, "load", unavailable)
+    monkeypatch.setattr(cv, "_native_warned", False)
+    monkeypatch.setenv("RUBIK_COVIS_BACKEND", "auto")
+    D1, D2, T, N1, N2 = _random_scene(26)
+    with pytest.warns(RuntimeWarning, match="native kernel unavailable .*no C\\+\\+ compiler"):
+        crit = pair_criteria(D1, D2, K, K, T, N1, N2)
+    ref = cv.reference_pair_criteria(D1, D2, K, K, T, N1, N2)
+    assert (crit.labels1 == ref[3]).all() and crit.scale_ratio == pytest.approx(ref[1], rel=1e-12)
+    assert cv.backend_for(torch.device("cpu"), 10) == "eager"
+    monkeypatch.setenv("RUBIK_COVIS_BACKEND", "native")
+    with pytest.raises(RuntimeError, match="RUBIK_COVIS_BACKEND=native: the native kernel is unavailable"):
+        pair_criteria(D1, D2, K, K, T, N1, N2)
+    monkeypatch.setenv("RUBIK_COVIS_BACKEND", "fast")
+    with pytest.raises(ValueError, match="expected auto, native, compiled or eager"):
+        pair_criteria(D1, D2, K, K, T, N1, N2)
+
+
+def test_native_build_is_cached_and_build_errors_are_reported(monkeypatch, tmp_path):
+    monkeypatch.setenv("RUBIK_NATIVE_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(native, "_libs", {})
+    monkeypatch.setattr(native, "_failed", {})
+    lib = native.load("covisibility")
+    assert lib.rubik_native_abi_version() == 1
+    (built,) = (tmp_path / "cache").glob("covisibility-*.so")
+    stamp = built.stat().st_mtime_ns
+    native._libs.clear()
+    native.load("covisibility")
+    assert [p.name for p in (tmp_path / "cache").iterdir()] == [built.name]  # reused, no temp files left
+    assert built.stat().st_mtime_ns == stamp
+    src = tmp_path / "src"
+    src.mkdir()
+    (src / "broken.cpp").write_text("int f( {\n")
+    monkeypatch.setattr(native, "SOURCE_DIR", src)
+    with pytest.raises(native.NativeUnavailable, match=r"compiling .*broken\.cpp .* failed"):
+        native.load("broken")
+    with pytest.raises(native.NativeUnavailable):  # the failure is remembered, not retried
+        native.load("broken")
 
 
 @pytest.mark.cuda
