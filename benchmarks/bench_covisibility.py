@@ -4,7 +4,8 @@ in the same run (`rubik_dataset.covisibility.reference_pair_criteria`).
 
     python benchmarks/bench_covisibility.py                  # 400×225 and 800×450, B = 1, 8, 32, 64
     python benchmarks/bench_covisibility.py --sizes 400x225 --batches 32 --profile
-    RUBIK_COVIS_BACKEND=eager python benchmarks/bench_covisibility.py   # without torch.compile
+    RUBIK_COVIS_BACKEND=compiled python benchmarks/bench_covisibility.py   # torch.compile instead of the C++ kernel
+    RUBIK_COVIS_BACKEND=eager python benchmarks/bench_covisibility.py      # plain torch ops
 
 Scene: a street canyon rendered analytically (ground, two façades, a far wall,
 sky above), image 2 moved forward/sideways and turned by a random amount per pair,
@@ -93,7 +94,9 @@ def main():
     ap.add_argument("--no-normals", action="store_true", help="let pair_criteria compute normals from depth")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    print(f"torch {torch.__version__}, {args.threads} threads, backend {os.environ.get('RUBIK_COVIS_BACKEND', 'auto')}")
+    backend = cv.backend_for(torch.device("cpu"), 64 * 2 * 400 * 225, 400 * 225)
+    print(f"torch {torch.__version__}, {args.threads} threads, RUBIK_COVIS_BACKEND="
+          f"{os.environ.get('RUBIK_COVIS_BACKEND', 'auto')} -> {backend}")
     for size in args.sizes.split(","):
         W, H = map(int, size.split("x"))
         batches = [int(b) for b in args.batches.split(",")]

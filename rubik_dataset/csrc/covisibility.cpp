@@ -165,8 +165,10 @@ void fold_copies(int32_t* h, int nb) {
 }
 
 // The two middle order statistics (ranks (n-1)/2 and n/2) of vals[0:n] given their
-// histogram; buf has room for n values.
-template <int (*BIN)(double)>
+// histogram (bin b = float32 bits >> SHIFT minus BASE, clamped to [0, nb)); buf has room
+// for n values. Candidates are picked by comparing float32 values with the bounds of the
+// middle bins, which selects exactly the values the histogram counted there, branch-free.
+template <int SHIFT, uint32_t BASE>
 void middle_pair(const double* vals, int64_t n, const int32_t* hist, int nb, double* buf, double* lo,
                  double* hi) {
   const int64_t k_lo = (n - 1) / 2, k_hi = n / 2;
@@ -178,10 +180,21 @@ void middle_pair(const double* vals, int64_t n, const int32_t* hist, int nb, dou
     if (next > k_hi) { b_hi = b; break; }
     cum = next;
   }
+  const float inf = std::numeric_limits<float>::infinity();
+  auto bin_start = [](int b) {
+    const uint32_t bits = static_cast<uint32_t>(b + (BASE >> SHIFT)) << SHIFT;
+    float f;
+    std::memcpy(&f, &bits, sizeof f);
+    return f;
+  };
+  const float f_lo = b_lo == 0 ? -inf : bin_start(b_lo);  // the end bins also hold the clamped values
+  const float f_hi = b_hi == nb - 1 ? inf : bin_start(b_hi + 1);
   int64_t m = 0;
   for (int64_t i = 0; i < n; ++i) {
-    const int b = BIN(vals[i]);
-    if (b >= b_lo && b <= b_hi) buf[m++] = vals[i];
+    const double v = vals[i];
+    const float f = static_cast<float>(v);
+    buf[m] = v;
+    m += (f >= f_lo) & (f < f_hi);
   }
   const int64_t j = k_lo - before;
   std::nth_element(buf, buf + j, buf + m);
@@ -241,9 +254,9 @@ int pair_criteria(const T* d1, const T* d2, const T* n1, const T* n2, const doub
       continue;
     }
     double lo, hi;
-    middle_pair<bin_ratio>(rk, n, hr, NB_R, buf, &lo, &hi);
+    middle_pair<SHIFT_R, ONE_BITS>(rk, n, hr, NB_R, buf, &lo, &hi);
     scale[b] = (std::sqrt(lo) + std::sqrt(hi)) / 2;
-    middle_pair<bin_angle>(ak, n, ha, NB_A, buf, &lo, &hi);
+    middle_pair<SHIFT_A, MIN_A_BITS>(ak, n, ha, NB_A, buf, &lo, &hi);
     angle[b] = (angle_deg(lo) + angle_deg(hi)) / 2;
   }
   return 0;
