@@ -2,14 +2,32 @@
 
     python benchmarks/bench_loaders.py                                  # builds a small embedded world
     python benchmarks/bench_loaders.py --release R --images ROOT        # an existing release
+    python benchmarks/bench_loaders.py --release demo/release --images demo/world --skip-filters
     python benchmarks/bench_loaders.py --rows 100000 --skip-loader      # filter latency only
 
-1. Throughput. Baseline A: for the same pairs, decode both JPEGs with OpenCV and turn
-   them into the same [3, H, W] tensors in a plain loop. Baseline B: A plus stacking
-   them into batches (what any batched pipeline pays). Measured: the same images
-   through `RubikPairs` (+ intrinsics, pose, criteria, optionally the label maps) and
-   `DataLoader(batch_size=8)`. Overhead = 1 - loader/baseline pairs/s in one process
-   (num_workers=0); target < 10 %. float32 and uint8 images; worker runs show scaling.
+1. Throughput (one thread for OpenCV and torch). For the same pairs, plain loops that use
+   nothing of this package:
+     A  decode both JPEGs with OpenCV, to [3, H, W] float in [0, 1] with the usual idiom
+        (`from_numpy(rgb).permute(2, 0, 1).contiguous().float().div_(255)`);
+     B  A + stacking into batches of `--batch-size` (the tensors a training step needs);
+     C  the same batches written directly into preallocated batch tensors (each JPEG
+        decoded, then split into the slot's channel planes and scaled there), i.e. the
+        conversion `RubikPairs` itself uses, in a bare loop: the strictest baseline.
+   With label maps ("masks"), each baseline also decodes the pair's two label PNGs (bytes
+   read from the release beforehand, so the baseline pays no I/O for them), resamples them
+   (nearest) to the image size and stacks them, as `RubikPairs` returns them.
+   Measured: the same pairs through `RubikPairs` (+ intrinsics, pose, criteria, ids,
+   optionally the label maps) and `DataLoader(batch_size)`, with the default `collate_fn`
+   and with `collate_fn=RubikPairs.collate` (what `RubikPairs.loader()` passes).
+   Before timing, the first batch of every route is checked to hold the same tensors.
+   Timing: the process CPU time (`time.process_time`, user + sys: robust to other jobs
+   on the machine) and the wall time. The release's pairs are cut into `--repeats`
+   windows of `--pairs` pairs (cycled); on each window every route runs once, in turn
+   (order reversed every other window), so a slow phase of the machine hits all routes
+   alike. Rates are medians over the windows; an overhead (1 - loader / baseline pairs/s;
+   negative: the loader is faster) is the median of the per-window ratios. Worker runs
+   (`--workers`, windows of `--worker-pairs`, worker start-up included) are compared by
+   wall time, with the CPU time of the main process plus its workers alongside.
 2. Filter latency on a synthetic release of `--rows` pairs in the release layout
    (shards of 5000 rows, row groups of 256, zstd, pairs sorted by box as the builder
    writes them; the label-map PNG columns are random bytes of `--blob-bytes`, which is
@@ -21,7 +39,9 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import shutil
+import statistics
 import sys
 import tempfile
 import time
@@ -48,52 +68,164 @@ def _world_release(tmp: Path) -> tuple[Path, Path]:
     return rel, root
 
 
-def bench_throughput(release: Path, images: Path, n_pairs: int, workers: list[int], batch_size: int = 8) -> None:
+def _children_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def _run(fn, *args) -> tuple[float, float, float]:
+    """(process CPU s, wall s, CPU s of the child processes reaped meanwhile, i.e. DataLoader
+    workers) of fn(*args)."""
+    c0, w0, k0 = time.process_time(), time.perf_counter(), _children_cpu()
+    fn(*args)
+    return time.process_time() - c0, time.perf_counter() - w0, _children_cpu() - k0
+
+
+def _interleaved(routes: dict, windows: list[list[int]]) -> dict[str, list[tuple[float, float, float]]]:
+    """Every route runs once on each window of pairs, in turn (order reversed every other
+    window), so that a slow phase of the machine hits all routes alike."""
+    runs: dict = {k: [] for k in routes}
+    for r, window in enumerate(windows):
+        for k in (list(routes) if r % 2 == 0 else list(routes)[::-1]):
+            runs[k].append(_run(routes[k], window))
+    return runs
+
+
+def _overhead(base: list[float], route: list[float]) -> float:
+    """Median over windows of 1 - route pairs/s / baseline pairs/s (time lists, same windows)."""
+    return statistics.median([1 - b / t for b, t in zip(base, route)])
+
+
+def bench_throughput(release: Path, images: Path, n_pairs: int, repeats: int, workers: list[int],
+                     worker_pairs: int, batch_size: int = 8) -> None:
     import cv2
     import torch
+    from torch.utils.data import DataLoader, Subset
 
-    from rubik_dataset.loaders.torch_dataset import RubikPairs, to_tensor
+    from rubik_dataset.loaders.hf import read_pairs
+    from rubik_dataset.loaders.torch_dataset import RubikPairs
 
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     ds_plain = RubikPairs(release, images, with_masks=False)
-    n = min(n_pairs, len(ds_plain))
-    idx = [i % len(ds_plain) for i in range(n)]
-    names = [(str(ds_plain.names1[i]), str(ds_plain.names2[i])) for i in idx]
+    total = len(ds_plain)
+    # window r: the next n_pairs pairs of the release (cycled); every route runs on the same windows
+    windows = [[(r * n_pairs + i) % total for i in range(n_pairs)] for r in range(repeats)]
+    w_windows = [[(r * worker_pairs + i) % total for i in range(worker_pairs)] for r in range(max(3, repeats // 4))]
+    rows = sorted({i for w in windows + w_windows for i in w})
+    path = {i: (str(images / ds_plain.names1[i]), str(images / ds_plain.names2[i])) for i in rows}
+    cells = read_pairs(release, columns=["covis1", "covis2"], verify="off")
+    png = {i: (cells.column("covis1")[i].as_py()["bytes"], cells.column("covis2")[i].as_py()["bytes"]) for i in rows}
     w, h = (int(v) for v in ds_plain.sizes1[0])
+    if (ds_plain.sizes1[rows] != (w, h)).any() or (ds_plain.sizes2[rows] != (w, h)).any():
+        raise SystemExit("bench_throughput: the baselines assume one image size in the release")
 
-    def direct(dtype, stack: bool):
-        batch = []
-        for a, b in names:
-            batch.append([to_tensor(cv2.cvtColor(cv2.imread(str(images / nm), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB),
-                                    dtype) for nm in (a, b)])
-            if stack and len(batch) == batch_size:
-                torch.stack([x[0] for x in batch]), torch.stack([x[1] for x in batch])
-                batch = []
+    # ---- baselines: plain loops over the same files, nothing of this package
+    def rgb(file):
+        return cv2.cvtColor(cv2.imread(file, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
-    def through(ds, nw):
-        sub = torch.utils.data.Subset(ds, idx)
-        for _ in torch.utils.data.DataLoader(sub, batch_size=batch_size, num_workers=nw):
-            pass
+    def tensor(img, dtype):
+        t = torch.from_numpy(img).permute(2, 0, 1).contiguous()
+        return t if dtype == torch.uint8 else t.to(dtype).div_(255.0)
 
-    direct(torch.float32, False)  # warm the page cache
-    print(f"[throughput] {n} pairs of {w}×{h} JPEGs ({len(ds_plain)} pairs in the release), batch {batch_size}, "
-          "1 thread")
+    def label(blob):
+        m = cv2.imdecode(np.frombuffer(blob, np.uint8), cv2.IMREAD_UNCHANGED)
+        return torch.from_numpy(cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST_EXACT))
+
+    def pair_tensors(i, dtype, masks):
+        return ([tensor(rgb(path[i][0]), dtype), tensor(rgb(path[i][1]), dtype)]
+                + ([label(png[i][0]), label(png[i][1])] if masks else []))
+
+    def loop_a(window, dtype, masks):
+        for i in window:
+            pair_tensors(i, dtype, masks)
+
+    def loop_b(window, dtype, masks, out=None):
+        for s in range(0, len(window), batch_size):
+            batch = [torch.stack(col) for col in zip(*(pair_tensors(i, dtype, masks)
+                                                        for i in window[s:s + batch_size]))]
+            if out is not None:
+                out.append(batch)
+
+    def loop_c(window, dtype, masks, out=None):
+        scratch = np.empty((3, h, w), np.uint8)
+        for s in range(0, len(window), batch_size):
+            chunk = window[s:s + batch_size]
+            ims = [torch.empty((len(chunk), 3, h, w), dtype=dtype) for _ in range(2)]
+            maps = [torch.empty((len(chunk), h, w), dtype=torch.uint8) for _ in range(2)] if masks else []
+            for j, i in enumerate(chunk):
+                for side in (0, 1):
+                    bgr = cv2.imread(path[i][side], cv2.IMREAD_COLOR)
+                    planes = scratch if dtype != torch.uint8 else ims[side][j].numpy()
+                    cv2.split(bgr, [planes[2], planes[1], planes[0]])  # BGR -> RGB planes, channels first
+                    if dtype != torch.uint8:
+                        ims[side][j].copy_(torch.from_numpy(planes)).div_(255.0)
+                    if masks:
+                        m = cv2.imdecode(np.frombuffer(png[i][side], np.uint8), cv2.IMREAD_UNCHANGED)
+                        cv2.resize(m, (w, h), dst=maps[side][j].numpy(), interpolation=cv2.INTER_NEAREST_EXACT)
+            if out is not None:
+                out.append(ims + maps)
+
+    # ---- the loader
+    def through(window, ds, collate, nw, out=None):
+        kw = {} if collate is None else {"collate_fn": collate}
+        for batch in DataLoader(Subset(ds, window), batch_size=batch_size, num_workers=nw, **kw):
+            if out is not None:
+                out.append([batch[k] for k in ("image1", "image2", "covis1", "covis2") if k in batch])
+
+    def first_batch(fn, *args) -> list:
+        out: list = []
+        fn(windows[0], *args, out=out)
+        return out[0]
+
+    print(f"[throughput] {w}×{h} JPEGs, {total} pairs in the release; {repeats} windows of {n_pairs} pairs, "
+          f"batch {batch_size}, 1 thread; routes interleaved per window; medians over the windows; "
+          "CPU = process time (user + sys)")
     for dtype in (torch.float32, torch.uint8):
-        t_a = _timeit(lambda: direct(dtype, False))
-        t_b = _timeit(lambda: direct(dtype, True))
         tag = str(dtype).replace("torch.", "")
-        print(f"  {tag}: baseline A, decode + tensor loop             {n / t_a:7.1f} pairs/s")
-        print(f"  {tag}: baseline B, A + stacking into batches        {n / t_b:7.1f} pairs/s")
-        for label, masks in (("RubikPairs+DataLoader, no masks", False), ("RubikPairs+DataLoader, masks", True)):
+        for masks in (False, True):
             ds = RubikPairs(release, images, with_masks=masks, image_dtype=dtype)
-            t = _timeit(lambda: through(ds, 0))
-            print(f"  {tag}: {label:<32} w=0 {n / t:7.1f} pairs/s   vs A: overhead {100 * (1 - t_a / t):5.1f} %   "
-                  f"vs B: overhead {100 * (1 - t_b / t):5.1f} %  (target < 10 %)")
+            routes = {
+                "A  plain loop: decode + tensor": lambda win: loop_a(win, dtype, masks),
+                "B  A + stacking into batches": lambda win: loop_b(win, dtype, masks),
+                "C  plain loop into batch tensors": lambda win: loop_c(win, dtype, masks),
+                "RubikPairs + DataLoader, default collate": lambda win: through(win, ds, None, 0),
+                "RubikPairs + DataLoader, RubikPairs.collate": lambda win: through(win, ds, RubikPairs.collate, 0),
+            }
+            # the routes must produce the same tensors before they are compared
+            ref = first_batch(loop_b, dtype, masks)
+            for other in (first_batch(loop_c, dtype, masks), first_batch(through, ds, None, 0),
+                          first_batch(through, ds, RubikPairs.collate, 0)):
+                assert all(torch.equal(x, y) for x, y in zip(ref, other, strict=True)), "routes disagree"
+            runs = _interleaved(routes, windows)
+            cpu = {k: [c for c, _, _ in v] for k, v in runs.items()}
+            wall = {k: [t for _, t, _ in v] for k, v in runs.items()}
+            base_b, base_c = list(routes)[1:3]
+            print(f"  {tag}, {'label maps' if masks else 'no masks'}:{'':<32}  pairs/s CPU   wall"
+                  "    overhead vs B: CPU   wall   vs C: CPU   wall")
+            for k in routes:
+                line = f"    {k:<46} {n_pairs / statistics.median(cpu[k]):7.1f} {n_pairs / statistics.median(wall[k]):7.1f}"
+                if k.startswith("RubikPairs"):
+                    ovh = {(b, t): 100 * _overhead(times[b], times[k])
+                           for b in (base_b, base_c) for t, times in (("cpu", cpu), ("wall", wall))}
+                    line += (f"   {ovh[base_b, 'cpu']:+14.1f} % {ovh[base_b, 'wall']:+5.1f} %"
+                             f"   {ovh[base_c, 'cpu']:+6.1f} % {ovh[base_c, 'wall']:+5.1f} %")
+                print(line)
         for nw in workers:
             ds = RubikPairs(release, images, with_masks=True, image_dtype=dtype)
-            t = _timeit(lambda: through(ds, nw), repeat=2)  # includes worker start-up
-            print(f"  {tag}: RubikPairs+DataLoader, masks    w={nw} {n / t:7.1f} pairs/s   ({t_b / t:4.2f}× baseline B)")
+            routes = {"B": lambda win: loop_b(win, dtype, True), "C": lambda win: loop_c(win, dtype, True),
+                      "default collate": lambda win: through(win, ds, None, nw),
+                      "RubikPairs.collate": lambda win: through(win, ds, RubikPairs.collate, nw)}
+            runs = _interleaved(routes, w_windows)
+            wall = {k: [t for _, t, _ in v] for k, v in runs.items()}
+            cpu_c = statistics.median([c for c, _, _ in runs["C"]])
+            for k in ("default collate", "RubikPairs.collate"):
+                cpu_all = statistics.median([c + kids for c, _, kids in runs[k]])  # main process + its workers
+                print(f"  {tag}, label maps, {nw} workers, {k:<19} {worker_pairs / statistics.median(wall[k]):7.1f} "
+                      f"pairs/s wall (B: {worker_pairs / statistics.median(wall['B']):6.1f}, "
+                      f"C: {worker_pairs / statistics.median(wall['C']):6.1f} in one process); CPU of main + workers "
+                      f"{1e3 * cpu_all / worker_pairs:4.2f} ms/pair (C: {1e3 * cpu_c / worker_pairs:4.2f}); "
+                      f"{len(w_windows)} windows of {worker_pairs} pairs, worker start-up included")
 
 
 # --------------------------------------------------------------------------- 2. filter latency
@@ -210,8 +342,10 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--release", type=Path, help="an existing release (default: build the embedded test world)")
     p.add_argument("--images", type=Path, help="its image root")
-    p.add_argument("--pairs", type=int, default=96, help="pairs per throughput run")
+    p.add_argument("--pairs", type=int, default=128, help="pairs per throughput window (the release's pairs, cycled)")
+    p.add_argument("--repeats", type=int, default=15, help="throughput windows, each run by every route (medians)")
     p.add_argument("--workers", type=int, nargs="*", default=[2])
+    p.add_argument("--worker-pairs", type=int, default=512, help="pairs per window of the worker runs")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--rows", type=int, default=100_000, help="rows of the synthetic filter benchmark")
     p.add_argument("--blob-bytes", type=int, default=1500, help="bytes per label-map cell in the synthetic table")
@@ -229,7 +363,8 @@ def main(argv=None) -> int:
                 release, images = args.release, args.images
                 if images is None:
                     p.error("--images is required with --release")
-            bench_throughput(release, images, args.pairs, args.workers, args.batch_size)
+            bench_throughput(release, images, args.pairs, args.repeats, args.workers, args.worker_pairs,
+                             args.batch_size)
         if not args.skip_filters:
             bench_filters(tmp, args.rows, args.blob_bytes, not args.no_hf)
     finally:

@@ -11,8 +11,8 @@ Memory layout (why it is safe with `num_workers > 0`): the small per-pair fields
 row, so forked workers share them without copy-on-write churn; the heavy fields
 (label-map PNGs, depth maps) are written once to an Arrow IPC file in the cache and
 memory-mapped, so every worker (forked or spawned) reads the same page cache and
-pickling the dataset only carries the file path. Images and PNGs are decoded per
-item, in the worker.
+pickling the dataset only carries the file path. Images and PNGs are decoded in the
+worker.
 
 Each item is a dict:
     image1, image2      float32 [3, H, W] RGB in [0, 1] (resized if `resize`; `image_dtype`)
@@ -30,12 +30,25 @@ Each item is a dict:
 With `maps_at_image_size=False` the maps keep their stored resolution and the item
 also carries K1_maps/K2_maps (intrinsics at the label resolution) and, with depth,
 K1_depth/K2_depth.
+
+Batches. `DataLoader` fetches a batch through `__getitems__`, which assembles it at once:
+each image is decoded and converted straight into its slot of one [B, 3, H, W] tensor
+(no per-item tensor, no second copy by stacking), maps likewise, and the small fields are
+gathered with one NumPy take per batch. What it returns, a `PairBatch`, reads as the list
+of the batch's items, so the default `collate_fn` (or yours) gives the same batch as
+per-item `__getitem__`; `collate_fn=RubikPairs.collate` (what `ds.loader(...)` passes)
+returns the assembled batch as is and skips the re-stacking (~25 % more pairs/s for
+float32 images at 400×225):
+
+    for batch in ds.loader(batch_size=8, num_workers=4, shuffle=True): ...
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Callable
 
@@ -43,6 +56,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
+from torch.utils.data import DataLoader, default_collate
 
 from ..errors import InputDataError, ReleaseError
 from ..geometry import resize_intrinsics
@@ -88,15 +102,15 @@ def output_size(width: int, height: int, resize) -> tuple[int, int]:
     raise ValueError(f"resize: expected None, an int (longer side) or a (width, height) pair, got {resize!r}")
 
 
-def read_image(root: Path, name: str, size: tuple[int, int] | None = None,
-               expected: tuple[int, int] | None = None) -> np.ndarray:
-    """Decode `root/name` as RGB uint8 H×W×3, resized to `size` (W, H) when given."""
+def read_bgr(root: str | os.PathLike, name: str, size: tuple[int, int] | None = None,
+             expected: tuple[int, int] | None = None) -> np.ndarray:
+    """Decode `root/name` as OpenCV's BGR uint8 H×W×3, resized to `size` (W, H) when given."""
     import cv2
 
-    path = root / name
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    path = os.path.join(root, name)  # a plain string join: 6× cheaper than pathlib per image
+    img = cv2.imread(path, cv2.IMREAD_COLOR)
     if img is None:  # diagnose only on failure: no extra stat per image on the fast path
-        if not path.is_file():
+        if not os.path.isfile(path):
             raise InputDataError(f"image {path} not found: is image_root ({root}) the nuScenes root the release "
                                  "was built from? (release paths are relative to it)")
         raise InputDataError(f"image {path} exists but cannot be decoded (truncated or not an image); "
@@ -105,18 +119,49 @@ def read_image(root: Path, name: str, size: tuple[int, int] | None = None,
     if expected is not None and (w, h) != tuple(expected):
         raise InputDataError(f"image {path} is {w}×{h} but the release says {expected[0]}×{expected[1]}: "
                              "wrong image_root, or the images were resized after the release was built")
-    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     if size is not None and (w, h) != tuple(size):
+        # per-channel filters: resizing before or after the BGR->RGB swap gives the same pixels
         interp = cv2.INTER_AREA if size[0] < w else cv2.INTER_LINEAR
         img = cv2.resize(img, tuple(size), interpolation=interp)
     return img
 
 
+def read_image(root: str | os.PathLike, name: str, size: tuple[int, int] | None = None,
+               expected: tuple[int, int] | None = None) -> np.ndarray:
+    """Decode `root/name` as RGB uint8 H×W×3, resized to `size` (W, H) when given."""
+    import cv2
+
+    return cv2.cvtColor(read_bgr(root, name, size, expected), cv2.COLOR_BGR2RGB)
+
+
 def to_tensor(img: np.ndarray, dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """H×W×3 uint8 -> contiguous [3, H, W] (float in [0, 1], or uint8 as is). Contiguous
+    """RGB H×W×3 uint8 -> contiguous [3, H, W] (float in [0, 1], or uint8 as is). Contiguous
     CHW matters: collating (stacking) strided channels-last views is ~1.6× slower."""
     t = torch.from_numpy(img).permute(2, 0, 1).contiguous()
     return t if dtype == torch.uint8 else t.to(dtype).div_(255.0)
+
+
+def image_into(out: torch.Tensor, bgr: np.ndarray, scratch: np.ndarray | None = None) -> torch.Tensor:
+    """BGR H×W×3 uint8 -> RGB written into the contiguous [3, H, W] tensor `out`; the same
+    values as `to_tensor` of the RGB image in `out`'s dtype (uint8 as is, float / 255).
+
+    `cv2.split` into the reversed planes does the BGR->RGB swap and the channels-first
+    layout in one pass, ~10× cheaper than torch's strided permute-copy (which was half of
+    the per-image conversion cost). `scratch`: a reusable 3×H×W uint8 buffer for float `out`."""
+    import cv2
+
+    if out.dtype == torch.uint8:
+        planes = out.numpy()
+    else:
+        planes = scratch if scratch is not None else np.empty(out.shape, np.uint8)
+    bgr_planes = [planes[2], planes[1], planes[0]]
+    got = cv2.split(bgr, bgr_planes)
+    if got[0] is not bgr_planes[0]:  # OpenCV allocated planes instead of filling ours
+        planes[:] = np.stack(got[::-1])
+    if out.dtype != torch.uint8:
+        out.copy_(torch.from_numpy(planes))
+        out.div_(255.0)  # to_tensor's division in the target dtype: bit-identical values
+    return out
 
 
 def _writable(a: np.ndarray) -> np.ndarray:
@@ -131,6 +176,80 @@ def resample_map(m: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     if (m.shape[1], m.shape[0]) == tuple(size):
         return m
     return cv2.resize(m, tuple(size), interpolation=cv2.INTER_NEAREST_EXACT)
+
+
+def _batch_tensor(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """An uninitialised batch tensor; inside a DataLoader worker it is allocated in shared
+    memory, as `default_collate` does, so handing the batch to the main process copies nothing."""
+    if torch.utils.data.get_worker_info() is None:
+        return torch.empty(shape, dtype=dtype)
+    elem = torch.empty(0, dtype=dtype)
+    storage = elem._typed_storage()._new_shared(math.prod(shape), device=elem.device)
+    return elem.new(storage).resize_(*shape)
+
+
+class _Ragged(Exception):
+    """The items of a batch differ in size: the batch cannot be assembled in one tensor."""
+
+
+def _put(slot: torch.Tensor, a: np.ndarray) -> None:
+    """Copy a per-item map into its batch slot (a map of another size cannot be stacked)."""
+    if tuple(slot.shape) != a.shape:
+        raise _Ragged
+    np.copyto(slot.numpy(), a)
+
+
+_TORCH_DTYPES = {np.dtype(np.float64): torch.float64, np.dtype(np.int64): torch.int64}
+
+
+def _as_tensors(batch: dict) -> dict:
+    """The NumPy fields of an assembled batch (K, pose, sizes, criteria, ...) as tensors.
+
+    In the main process: zero-copy `from_numpy` (the cheapest; ~0.1 ms less per batch than
+    packing). In a DataLoader worker: views into one shared-memory storage per dtype. A
+    worker hands every storage of a batch to the main process separately (a file
+    descriptor and a socket round trip each); two storages instead of ~15 cut the main
+    process's CPU by a third and the wall time by ~10 % with 2 workers (2-core CI machine)."""
+    arrays = {k: v for k, v in batch.items() if isinstance(v, np.ndarray)}
+    if torch.utils.data.get_worker_info() is None:
+        batch.update((k, torch.from_numpy(v)) for k, v in arrays.items())
+        return batch
+    for dt in {v.dtype for v in arrays.values()}:
+        keys = [k for k, v in arrays.items() if v.dtype == dt]
+        sizes = [arrays[k].size for k in keys]
+        arena = _batch_tensor((sum(sizes),), _TORCH_DTYPES[dt])
+        np.concatenate([arrays[k].ravel() for k in keys], out=arena.numpy())
+        batch.update((k, part.view(arrays[k].shape)) for k, part in zip(keys, arena.split(sizes)))
+    return batch
+
+
+class PairBatch(Sequence):
+    """A batch assembled by `RubikPairs.__getitems__`.
+
+    `collated` is the dict `default_collate` would make of the items (same keys, order,
+    dtypes and values). The object also reads as the sequence of the items themselves
+    (dicts of views into `collated`, built on first access), so any `collate_fn` works.
+    """
+
+    __slots__ = ("collated", "_n", "_items")
+
+    def __init__(self, collated: dict, n: int):
+        self.collated, self._n, self._items = collated, n, [None] * n
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __getitem__(self, j):
+        if isinstance(j, slice):
+            return [self[k] for k in range(*j.indices(self._n))]
+        j = range(self._n)[j]  # negative indices, IndexError
+        if self._items[j] is None:
+            # "index" is a Python int in an item, as in __getitem__
+            self._items[j] = {k: int(v[j]) if k == "index" else v[j] for k, v in self.collated.items()}
+        return self._items[j]
+
+    def __repr__(self) -> str:
+        return f"PairBatch({self._n} pairs: {', '.join(self.collated)})"
 
 
 class RubikPairs(torch.utils.data.Dataset):
@@ -160,6 +279,7 @@ class RubikPairs(torch.utils.data.Dataset):
                  image_dtype: torch.dtype = torch.float32, verify=None, cache: str | os.PathLike | None = None):
         self.release_dir = Path(release_dir)
         self.image_root = Path(image_root)
+        self._root = str(self.image_root)
         if not self.image_root.is_dir():
             raise InputDataError(f"image_root {self.image_root} is not a folder: pass the nuScenes root "
                                  "(the folder holding samples/ and sweeps/)")
@@ -263,18 +383,21 @@ class RubikPairs(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.pair_ids)
 
-    def __getitem__(self, i: int) -> dict:
+    def _row(self, i) -> int:
         if not -len(self) <= i < len(self):
             raise IndexError(f"index {i} out of range for {len(self)} pairs")
-        i = int(i) % len(self)
+        return int(i) % len(self)
+
+    def __getitem__(self, i: int) -> dict:
+        i = self._row(i)
         item: dict = {"index": i, "pair_id": str(self.pair_ids[i]), "scene": str(self.scenes[i]),
                       "name1": str(self.names1[i]), "name2": str(self.names2[i])}
         heavy = self._heavy_table()
-        for s, K, names, sizes in (("1", self.K1, self.names1, self.sizes1), ("2", self.K2, self.names2, self.sizes2)):
+        for s, K, sizes in (("1", self.K1, self.sizes1), ("2", self.K2, self.sizes2)):
             w0, h0 = (int(v) for v in sizes[i])
             size = output_size(w0, h0, self.resize)
-            img = read_image(self.image_root, str(names[i]), size, expected=(w0, h0))
-            item[f"image{s}"] = to_tensor(img, self.image_dtype)
+            img = read_bgr(self._root, item[f"name{s}"], size, expected=(w0, h0))
+            item[f"image{s}"] = image_into(torch.empty((3, size[1], size[0]), dtype=self.image_dtype), img)
             item[f"K{s}"] = torch.from_numpy(K[i].copy() if size == (w0, h0) else resize_intrinsics(K[i], (w0, h0), size))
             item[f"size{s}"] = torch.tensor(size, dtype=torch.int64)
             item[f"scale{s}"] = torch.tensor([size[0] / w0, size[1] / h0], dtype=torch.float64)
@@ -301,6 +424,90 @@ class RubikPairs(torch.utils.data.Dataset):
         if self.transform is not None:
             item = self.transform(item)
         return item
+
+    # ----------------------------------------------------------------- batches
+    def __getitems__(self, indices) -> PairBatch | list[dict]:
+        """The items at `indices` in one go (DataLoader calls this for each batch).
+
+        Returns a `PairBatch` (see the module docstring), or a plain list of
+        `__getitem__` items when the batch cannot be assembled in one piece: with a
+        `transform` (it runs per item), or when the items' sizes differ.
+        """
+        rows = [self._row(i) for i in indices]
+        if self.transform is None and rows:
+            try:
+                return PairBatch(self._assemble(np.asarray(rows, dtype=np.int64)), len(rows))
+            except _Ragged:
+                pass
+        return [self[i] for i in rows]
+
+    @staticmethod
+    def collate(batch):
+        """`collate_fn` for a DataLoader: a `PairBatch` is already collated and is returned as
+        is; anything else (e.g. items of a ConcatDataset) goes through `default_collate`."""
+        if isinstance(batch, PairBatch):
+            return batch.collated
+        return default_collate(batch)
+
+    def loader(self, **kwargs) -> DataLoader:
+        """`DataLoader(self, collate_fn=RubikPairs.collate, **kwargs)`."""
+        kwargs.setdefault("collate_fn", RubikPairs.collate)
+        return DataLoader(self, **kwargs)
+
+    def _assemble(self, rows: np.ndarray) -> dict:
+        """The collated batch of `rows`: same keys, order, dtypes and values as
+        `default_collate([self[i] for i in rows])`. Raises `_Ragged` when sizes differ.
+        Small numeric fields are gathered as NumPy arrays, made tensors by `_as_tensors`."""
+        n = len(rows)
+        batch: dict = {"index": rows, "pair_id": self.pair_ids[rows].tolist(), "scene": self.scenes[rows].tolist(),
+                       "name1": self.names1[rows].tolist(), "name2": self.names2[rows].tolist()}
+        heavy = self._heavy_table()
+        for s, K, sizes in (("1", self.K1, self.sizes1), ("2", self.K2, self.sizes2)):
+            orig = sizes[rows]
+            if (orig != orig[0]).any():
+                raise _Ragged  # mixed source sizes (rare): left to the per-item path
+            w0, h0 = (int(v) for v in orig[0])
+            size = output_size(w0, h0, self.resize)
+            # each image is converted straight into its batch slot: no per-item tensor to stack
+            images = _batch_tensor((n, 3, size[1], size[0]), self.image_dtype)
+            scratch = np.empty((3, size[1], size[0]), np.uint8)
+            for j, name in enumerate(batch[f"name{s}"]):
+                image_into(images[j], read_bgr(self._root, name, size, expected=(w0, h0)), scratch)
+            batch[f"image{s}"] = images
+            Ks = K[rows]
+            batch[f"K{s}"] = Ks if size == (w0, h0) else resize_intrinsics(Ks, (w0, h0), size)
+            batch[f"size{s}"] = np.repeat(np.asarray([size], np.int64), n, axis=0)
+            batch[f"scale{s}"] = np.repeat(np.asarray([[size[0] / w0, size[1] / h0]], np.float64), n, axis=0)
+            if self.with_masks:
+                maps = self._maps(heavy.column(f"covis{s}"), decode_labels_png, rows, size, torch.uint8)
+                if not self.maps_at_image_size:
+                    batch[f"K{s}_maps"] = resize_intrinsics(Ks, (w0, h0), (maps.shape[2], maps.shape[1]))
+                batch[f"covis{s}"] = maps
+            if self.with_depth:
+                maps = self._maps(heavy.column(f"depth{s}"), decode_depth, rows, size, torch.float32)
+                if not self.maps_at_image_size:
+                    Kd = heavy.column(f"K{s}_depth").take(pa.array(rows))
+                    batch[f"K{s}_depth"] = np.asarray(Kd.to_pylist(), dtype=np.float64).reshape(n, 3, 3)
+                batch[f"depth{s}"] = maps
+        batch["cam2_from_cam1"] = self.cam2_from_cam1[rows]
+        for c in _FLOATS:
+            batch[c] = self.criteria[c][rows]
+        for c in _INTS:
+            batch[c] = self.ints[c][rows]
+        return _as_tensors(batch)
+
+    def _maps(self, col, decode, rows: np.ndarray, size: tuple[int, int], dtype: torch.dtype) -> torch.Tensor:
+        """[B, h, w] of the decoded `col` cells at `rows` (label maps or depth), resampled to
+        `size` unless `maps_at_image_size=False`."""
+        maps = None
+        for j, r in enumerate(rows.tolist()):
+            m = decode(col[r].as_py())
+            if self.maps_at_image_size:
+                m = resample_map(m, size)
+            if maps is None:
+                maps = _batch_tensor((len(rows), *m.shape), dtype)
+            _put(maps[j], m)
+        return maps
 
     def __repr__(self) -> str:
         return (f"RubikPairs({len(self)} pairs from {self.release_dir}, images {self.image_root}, "

@@ -168,3 +168,94 @@ def test_missing_image_names_the_file(release_dir, tmp_path):
         ds[0]
     with pytest.raises(InputDataError, match="not a folder"):
         RubikPairs(release_dir, tmp_path / "nowhere")
+
+
+# --------------------------------------------------------------------------- batched fetch (__getitems__)
+def _assert_same_batch(got: dict, want: dict):
+    assert list(got) == list(want)  # same keys, same order
+    for k, w in want.items():
+        g = got[k]
+        if isinstance(w, torch.Tensor):
+            assert isinstance(g, torch.Tensor) and g.dtype == w.dtype and g.shape == w.shape and g.is_contiguous(), k
+            assert torch.equal(g, w) or torch.equal(g.nan_to_num(-1.0), w.nan_to_num(-1.0)), k
+        else:
+            assert type(g) is type(w) and g == w, k
+
+
+@pytest.mark.parametrize("kwargs", [
+    dict(),
+    dict(with_masks=False, image_dtype=torch.uint8),
+    dict(resize=(96, 54), with_depth=True, image_dtype=torch.float16),
+    dict(resize=500, with_depth=True, maps_at_image_size=False, image_dtype=torch.float64),
+])
+def test_getitems_batch_equals_default_collated_items(release_dir, world_root, kwargs):
+    from torch.utils.data import default_collate
+
+    from rubik_dataset.loaders.torch_dataset import PairBatch
+
+    ds = RubikPairs(release_dir, world_root, **kwargs)
+    idx = [3, 0, -1, len(ds) // 2]
+    batch = ds.__getitems__(idx)
+    assert isinstance(batch, PairBatch) and len(batch) == len(idx)
+    items = [ds[i] for i in idx]
+    want = default_collate(items)
+    _assert_same_batch(RubikPairs.collate(batch), want)
+    _assert_same_batch(default_collate(batch), want)  # a PairBatch also reads as its items
+    for j, item in enumerate(items):
+        _assert_same_batch(batch[j], item)
+    _assert_same_batch(batch[-1], items[-1])
+    assert [b["pair_id"] for b in batch[1:3]] == [it["pair_id"] for it in items[1:3]]
+    with pytest.raises(IndexError):
+        batch[len(idx)]
+    with pytest.raises(IndexError):
+        ds.__getitems__([0, len(ds)])
+
+
+def test_images_equal_a_plain_opencv_decode(release_dir, world_root):
+    """The split-into-planes conversion gives exactly the usual RGB -> resize -> [3, H, W] / 255."""
+    import cv2
+
+    w, h = (int(v) for v in RubikPairs(release_dir, world_root, with_masks=False).sizes1[0])
+    for resize, interp in ((None, None), (max(w, h) // 2, cv2.INTER_AREA), (2 * max(w, h), cv2.INTER_LINEAR)):
+        for dtype in (torch.float32, torch.uint8):
+            ds = RubikPairs(release_dir, world_root, resize=resize, with_masks=False, image_dtype=dtype)
+            first = next(iter(ds.loader(batch_size=3)))
+            for j in range(3):
+                rgb = cv2.cvtColor(cv2.imread(str(world_root / ds.names2[j])), cv2.COLOR_BGR2RGB)
+                if interp is not None:
+                    rgb = cv2.resize(rgb, output_size(w, h, resize), interpolation=interp)
+                want = torch.from_numpy(rgb).permute(2, 0, 1)
+                want = want.contiguous() if dtype == torch.uint8 else want.float().div(255.0)
+                assert torch.equal(ds[j]["image2"], want) and torch.equal(first["image2"][j], want)
+
+
+def test_loader_with_two_workers_equals_the_per_item_batches(release_dir, world_root):
+    from torch.utils.data import DataLoader, default_collate
+
+    ds = RubikPairs(release_dir, world_root, resize=(96, 54), with_depth=True)
+    want = [default_collate([ds[i] for i in range(s, min(s + 5, len(ds)))]) for s in range(0, len(ds), 5)]
+    for loader in (ds.loader(batch_size=5, num_workers=2), DataLoader(ds, batch_size=5, num_workers=2)):
+        got = list(loader)
+        assert len(got) == len(want)
+        for g, w in zip(got, want):
+            _assert_same_batch(g, w)
+
+
+def test_batched_fetch_falls_back_to_items(release_dir, world_root):
+    def flip(item):
+        item["image1"] = item["image1"].flip(-1)
+        return item
+
+    ds = RubikPairs(release_dir, world_root, with_masks=False, transform=flip)
+    got = ds.__getitems__([1, 2])
+    assert isinstance(got, list) and torch.equal(got[0]["image1"], ds[1]["image1"])  # transform per item
+    batch = next(iter(ds.loader(batch_size=2)))  # collate: a plain list goes through default_collate
+    assert batch["image1"].shape[0] == 2 and torch.equal(batch["image1"][1], ds[1]["image1"])
+    plain = RubikPairs(release_dir, world_root, with_masks=False)
+    assert torch.equal(batch["image1"][0], plain[0]["image1"].flip(-1))
+
+
+def test_batched_fetch_names_a_missing_image(release_dir, tmp_path):
+    ds = RubikPairs(release_dir, tmp_path, with_masks=False)
+    with pytest.raises(InputDataError, match=re.escape(str(tmp_path / ds.names1[2]))):
+        next(iter(ds.loader(batch_size=4, sampler=[2, 3])))
