@@ -357,6 +357,17 @@ def test_compiled_backend_matches_eager(monkeypatch):
     torch.testing.assert_close(eager.viewpoint_deg, comp.viewpoint_deg, rtol=1e-5, atol=1e-6)
 
 
+@pytest.fixture
+def native_kernel():
+    """The C++ kernel; skipped only where no compiler exists (a failing build fails)."""
+    try:
+        return native.load("covisibility")
+    except native.NativeUnavailable as err:
+        if "no C++ compiler" in str(err):
+            pytest.skip(str(err))
+        raise
+
+
 def _backend_run(monkeypatch, backend, *args):
     monkeypatch.setenv("RUBIK_COVIS_BACKEND", backend)
     return pair_criteria(*args)
@@ -364,7 +375,7 @@ def _backend_run(monkeypatch, backend, *args):
 
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("with_normals", [True, False])
-def test_native_backend_matches_eager(monkeypatch, dtype, with_normals):
+def test_native_backend_matches_eager(native_kernel, monkeypatch, dtype, with_normals):
     """The C++ kernel (CPU default) gives the torch path's labels and criteria, for
     pairs of different sizes, intrinsics, NaN / negative depth and normals from depth."""
     w2, h2 = 90, 40
@@ -388,7 +399,7 @@ def test_native_backend_matches_eager(monkeypatch, dtype, with_normals):
     torch.testing.assert_close(eager.viewpoint_deg, nat.viewpoint_deg, rtol=10 * rtol, atol=1e-9)
 
 
-def test_native_medians_are_exact_on_ties_and_wide_spreads(monkeypatch):
+def test_native_medians_are_exact_on_ties_and_wide_spreads(native_kernel, monkeypatch):
     """Pure rotation (every ratio exactly 1, every angle 0: one histogram bin holds all
     values) and a wide-baseline pair, against the float64 SPEC transcription."""
     T = pose_from_centre(rot_y(10.0), [0, 0, 0])
@@ -405,7 +416,7 @@ def test_native_medians_are_exact_on_ties_and_wide_spreads(monkeypatch):
     assert crit.viewpoint_deg == pytest.approx(ref[2], rel=1e-10)
 
 
-def test_native_threads_do_not_change_results(monkeypatch):
+def test_native_threads_do_not_change_results(native_kernel, monkeypatch):
     scenes = [_random_scene(s) for s in range(16, 23)]
     D1, D2, T, N1, N2 = (torch.from_numpy(np.stack(x)).float() for x in zip(*scenes))
     args = (D1, D2, torch.from_numpy(K), torch.from_numpy(K), T.double(), N1, N2)
@@ -430,7 +441,7 @@ def _in_forked_child(args):
     return sorted(chunks), pair_criteria(*args).scale_ratio
 
 
-def test_native_runs_in_forked_workers(monkeypatch):
+def test_native_runs_in_forked_workers(native_kernel, monkeypatch):
     """A fork after the parent used the native thread pool: the child gets a fresh pool."""
     import multiprocessing as mp
 
@@ -467,7 +478,7 @@ def test_without_native_kernel_falls_back_with_a_warning(monkeypatch):
         pair_criteria(D1, D2, K, K, T, N1, N2)
 
 
-def test_native_build_is_cached_and_build_errors_are_reported(monkeypatch, tmp_path):
+def test_native_build_is_cached_and_build_errors_are_reported(native_kernel, monkeypatch, tmp_path):
     monkeypatch.setenv("RUBIK_NATIVE_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(native, "_libs", {})
     monkeypatch.setattr(native, "_failed", {})
