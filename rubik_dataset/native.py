@@ -71,7 +71,7 @@ def _cpu_signature() -> str:
     return "\n".join(sig)
 
 
-def _build(name: str) -> Path:
+def _build(name: str, rebuild: bool = False) -> Path:
     src = SOURCE_DIR / f"{name}.cpp"
     cxx = _compiler()
     try:
@@ -80,7 +80,7 @@ def _build(name: str) -> Path:
         raise NativeUnavailable(f"{cxx} --version failed: {err}") from err
     key = hashlib.sha256("\0".join([src.read_text(), " ".join(FLAGS), version, _cpu_signature()]).encode())
     out = cache_dir() / f"{name}-{key.hexdigest()[:16]}.so"
-    if out.exists():
+    if out.exists() and not rebuild:
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
     # build next to the target and rename: concurrent builders (DataLoader workers,
@@ -108,7 +108,11 @@ def load(name: str) -> ctypes.CDLL:
         try:
             if os.name != "posix":
                 raise NativeUnavailable(f"native kernels are built on POSIX systems only, not {os.name}")
-            lib = ctypes.CDLL(str(_build(name)))
+            path = _build(name)
+            try:
+                lib = ctypes.CDLL(str(path))
+            except OSError:  # a damaged cache entry (disk full, copied cache): build it again, once
+                lib = ctypes.CDLL(str(_build(name, rebuild=True)))
         except (NativeUnavailable, OSError, subprocess.SubprocessError) as err:
             _failed[name] = str(err)
             raise NativeUnavailable(str(err)) from err

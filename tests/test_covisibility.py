@@ -490,6 +490,13 @@ def test_native_build_is_cached_and_build_errors_are_reported(native_kernel, mon
     native.load("covisibility")
     assert [p.name for p in (tmp_path / "cache").iterdir()] == [built.name]  # reused, no temp files left
     assert built.stat().st_mtime_ns == stamp
+    # a damaged cache entry (never loaded in this process) is rebuilt, not fatal
+    monkeypatch.setenv("RUBIK_NATIVE_CACHE", str(tmp_path / "damaged"))
+    damaged = native._build("covisibility")
+    damaged.write_bytes(b"not a shared library")
+    native._libs.clear()
+    assert native.load("covisibility").rubik_native_abi_version() == 1
+    assert damaged.read_bytes()[:4] == b"\x7fELF"
     src = tmp_path / "src"
     src.mkdir()
     (src / "broken.cpp").write_text("int f( {\n")
