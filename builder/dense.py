@@ -15,7 +15,6 @@ Chunk columns: `i`, `j` (int32, pair indices into the scene's images.parquet),
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +22,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import torch
 
+from ..caching import write_parquet_atomic
 from ..geometry import relative_pose
 from . import pairs as pairs_mod
 
@@ -115,9 +115,7 @@ def run_scene(pairs_scene_dir: Path, depth_cache: Path, out_scene_dir: Path, chu
                 pbar.update(len(i[a:a + batch_size]))
         table = pa.table({"i": i, "j": j, **{key: np.concatenate(v) for key, v in cols.items()}},
                          schema=CHUNK_SCHEMA)
-        tmp = path.with_suffix(".parquet.tmp")
-        pq.write_table(table, tmp, compression="zstd")
-        os.replace(tmp, path)
+        write_parquet_atomic(table, path, compression="zstd")
     info = {"scene": images.scene, "n_pairs": n_pairs, "n_chunks": n_chunks}
     done.write_text(json.dumps(info))
     return info

@@ -22,13 +22,13 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import os
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from rubik_dataset.caching import write_bytes_atomic, write_parquet_atomic
 from rubik_dataset.errors import InputDataError, RubikError
 
 from .depth_providers import (PRESETS, DepthPrediction, ImageRequest, make_provider, provider_key,
@@ -74,9 +74,7 @@ def save_record(path: Path, depth: np.ndarray, normals: np.ndarray, K: np.ndarra
     np.savez_compressed(buf, depth=d16, normals=np.asarray(normals, dtype=np.float16),
                         K=np.asarray(K, dtype=np.float64), normals_source=np.str_(normals_source))
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    tmp.write_bytes(buf.getvalue())
-    os.replace(tmp, path)
+    write_bytes_atomic(path, buf.getvalue())
 
 
 def load_depth(cache_dir: str | Path, filename: str) -> DepthRecord:
@@ -216,7 +214,6 @@ def main(root, lifted_dir, out_dir, provider: str = "truth", provider_conf: dict
 
 def _write_index(cache: Path, items: list[_Item], resolution) -> None:
     import pyarrow as pa
-    import pyarrow.parquet as pq
 
     from .depth_providers import working_intrinsics
 
@@ -234,10 +231,7 @@ def _write_index(cache: Path, items: list[_Item], resolution) -> None:
         rows["path"].append(str(path.relative_to(cache)))
         with np.load(path) as z:  # lazy: reads only this small member
             rows["normals_source"].append(str(z["normals_source"]) if "normals_source" in z.files else "")
-    table = pa.table(dict(rows))
-    tmp = cache / (INDEX_FILE + ".tmp")
-    pq.write_table(table, tmp)
-    os.replace(tmp, cache / INDEX_FILE)
+    write_parquet_atomic(pa.table(dict(rows)), cache / INDEX_FILE)
 
 
 # --------------------------------------------------------------------------- CLI

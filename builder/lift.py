@@ -20,7 +20,6 @@ import argparse
 import dataclasses
 import json
 import math
-import os
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -34,7 +33,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from rubik_dataset.errors import InputDataError, RubikError
-from rubik_dataset.caching import config_key
+from rubik_dataset.caching import config_key, write_parquet_atomic, write_text_atomic
 from rubik_dataset.geometry import camera_center
 from rubik_dataset.schema import MAT3, MAT4, matrix
 
@@ -270,9 +269,7 @@ def lift_scene(root: str | Path, scene: str, out_dir: str | Path, conf: LiftConf
     _write_poses(scene_dir / POSES_FILE, images, lifted, registered, inlier, residual)
     shutil.rmtree(scene_dir / WORK_DIR, ignore_errors=True)
     stats["wall_s"] = round(time.perf_counter() - t_start, 3)
-    tmp = scene_dir / (STATS_FILE + ".tmp")
-    tmp.write_text(json.dumps(stats, indent=2))
-    os.replace(tmp, scene_dir / STATS_FILE)  # last and atomic: the scene is done
+    write_text_atomic(scene_dir / STATS_FILE, json.dumps(stats, indent=2))  # last: the scene is done
     return stats
 
 
@@ -293,9 +290,7 @@ def _write_poses(path: Path, images, lifted, registered, inlier, residual) -> No
         "inlier": inlier.tolist(),
         "planar_residual_m": [None if not np.isfinite(r) else float(r) for r in residual],
     }
-    tmp = path.with_suffix(".parquet.tmp")
-    pq.write_table(pa.table(cols, schema=POSES_SCHEMA), tmp)
-    os.replace(tmp, path)
+    write_parquet_atomic(pa.table(cols, schema=POSES_SCHEMA), path)
 
 
 def _lift_scene_job(args):

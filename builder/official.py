@@ -38,6 +38,7 @@ import numpy as np
 import pyarrow as pa
 
 from .. import __version__, schema
+from ..caching import write_text_atomic
 from ..errors import InputDataError
 
 DEFAULT_RESOLUTION = (400, 225)  # the builder's default working resolution (builder/depth.py)
@@ -506,10 +507,7 @@ def export_official(release_dir, out_json, split: str | None = None, indent: int
         entry = {"K1": K1[k].tolist(), "K2": K2[k].tolist(), "rel_pose": T[k].tolist()}
         out.setdefault(keys.get(str(box), str(box)), {}).setdefault(scene, {})[key] = entry
     out_json.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_json.with_name(out_json.name + ".tmp")
-    tmp.write_text(json.dumps(out, indent=indent))
-    tmp.replace(out_json)
-    return out_json
+    return write_text_atomic(out_json, json.dumps(out, indent=indent))
 
 
 # --------------------------------------------------------------------------- CLI

@@ -23,7 +23,6 @@ with i < j, written block by block, never all pairs in memory) and `stats.json`
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,6 +30,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..caching import atomic_output, write_parquet_atomic
 from ..geometry import backproject, invert_pose, transform_points
 
 PIXEL_MARGIN = 0.5     # px, enlarges both the source frustum and the target cone
@@ -173,7 +173,7 @@ def write_scene_images(path: Path, images: SceneImages) -> None:
         "depth_max": np.asarray(images.depth_max, np.float64),
     }, schema=IMAGES_SCHEMA.with_metadata({"work_size": json.dumps([int(x) for x in images.work_size]),
                                            "scene": images.scene}))
-    _atomic_write_table(table, path)
+    write_parquet_atomic(table, path, compression="zstd")
 
 
 def read_scene_images(path: Path) -> SceneImages:
@@ -195,24 +195,17 @@ def read_scene_images(path: Path) -> SceneImages:
         depth_max=t.column("depth_max").to_numpy(zero_copy_only=False))
 
 
-def _atomic_write_table(table: pa.Table, path: Path) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    pq.write_table(table, tmp, compression="zstd")
-    os.replace(tmp, path)
-
-
 def write_candidates(scene_dir: Path, images: SceneImages, prune: bool = True) -> dict:
     """Write one scene's images and candidate pairs; returns (and writes) its stats."""
     scene_dir.mkdir(parents=True, exist_ok=True)
     write_scene_images(scene_dir / IMAGES_FILE, images)
-    tmp = scene_dir / (CANDIDATES_FILE + ".tmp")
     n_kept = 0
-    with pq.ParquetWriter(tmp, CANDIDATES_SCHEMA, compression="zstd") as w:
+    with atomic_output(scene_dir / CANDIDATES_FILE) as tmp, \
+            pq.ParquetWriter(tmp, CANDIDATES_SCHEMA, compression="zstd") as w:
         for ii, jj in candidate_blocks(images, prune=prune):
             if len(ii):
                 w.write_table(pa.table({"i": ii, "j": jj}, schema=CANDIDATES_SCHEMA))
                 n_kept += len(ii)
-    os.replace(tmp, scene_dir / CANDIDATES_FILE)
     n = len(images)
     stats = {"scene": images.scene, "n_images": n, "n_pairs": n * (n - 1) // 2,
              "n_candidates": n_kept, "pruned": n * (n - 1) // 2 - n_kept, "prune": prune}

@@ -58,6 +58,7 @@ import pyarrow.parquet as pq
 import torch
 from torch.utils.data import DataLoader, default_collate
 
+from ..caching import atomic_output
 from ..errors import InputDataError, ReleaseError
 from ..geometry import resize_intrinsics
 from ..schema import DEPTH_CONFIG, MANIFEST_FILE, decode_depth, decode_labels_png
@@ -341,10 +342,8 @@ class RubikPairs(torch.utils.data.Dataset):
             cols.update(self._depth_columns())
         table = pa.table(cols)
         folder.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".tmp{os.getpid()}")
-        with pa.OSFile(str(tmp), "wb") as sink, pa.ipc.new_file(sink, table.schema) as w:
+        with atomic_output(path) as tmp, pa.OSFile(str(tmp), "wb") as sink, pa.ipc.new_file(sink, table.schema) as w:
             w.write_table(table, max_chunksize=4096)
-        os.replace(tmp, path)
         return path
 
     def _depth_columns(self) -> dict:

@@ -24,6 +24,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..caching import write_text_atomic
 from ..errors import ReleaseError
 from ..schema import sha256_file
 from ..schema import (BOXES_FILE, CONFIG_COLUMNS, MANIFEST_FILE, PAIRS_CONFIG, SUPPORTED_FORMAT_VERSIONS,
@@ -329,10 +330,8 @@ def ensure_release(release_dir, verify: str | bool | None = None) -> dict:
     if verify == "full":
         try:
             stamp.parent.mkdir(parents=True, exist_ok=True)
-            tmp = stamp.with_suffix(f".tmp{os.getpid()}")
-            tmp.write_text(json.dumps({"release": str(release_dir.resolve()), "manifest": manifest_sha,
-                                       "files": _file_stats(release_dir, manifest["files"])}))
-            os.replace(tmp, stamp)
+            write_text_atomic(stamp, json.dumps({"release": str(release_dir.resolve()), "manifest": manifest_sha,
+                                                 "files": _file_stats(release_dir, manifest["files"])}))
         except OSError:
             pass  # an unwritable cache only costs a re-hash next time
     return manifest

@@ -21,12 +21,13 @@ import os
 import platform
 import shutil
 import subprocess
-import tempfile
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import torch
+
+from .caching import atomic_output
 
 SOURCE_DIR = Path(__file__).parent / "csrc"
 FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-fno-trapping-math", "-fopenmp-simd"]
@@ -83,18 +84,11 @@ def _build(name: str, rebuild: bool = False) -> Path:
     if out.exists() and not rebuild:
         return out
     out.parent.mkdir(parents=True, exist_ok=True)
-    # build next to the target and rename: concurrent builders (DataLoader workers,
-    # parallel test processes) never load a half-written library
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=out.parent)
-    os.close(fd)
-    try:
-        proc = subprocess.run([cxx, *FLAGS, str(src), "-o", tmp], capture_output=True, text=True, timeout=300)
+    # concurrent builders (DataLoader workers, parallel test processes) never load a half-written library
+    with atomic_output(out) as tmp:
+        proc = subprocess.run([cxx, *FLAGS, str(src), "-o", str(tmp)], capture_output=True, text=True, timeout=300)
         if proc.returncode != 0:
             raise NativeUnavailable(f"compiling {src} with {cxx} failed:\n{proc.stderr.strip()[-2000:]}")
-        os.replace(tmp, out)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return out
 
 

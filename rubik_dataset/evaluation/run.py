@@ -24,6 +24,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from ..caching import write_parquet_atomic
 from ..errors import InputDataError, RubikError
 from .data import DepthStore, PairRecord, load_image, read_pairs
 from .matchers import PairContext, as_matches, get_matcher
@@ -125,11 +126,7 @@ def _read_journal(path: Path, header: dict) -> list[dict]:
 
 
 def write_results(rows: list[dict], out: Path) -> Path:
-    table = pa.Table.from_pylist(rows, schema=RESULT_SCHEMA)
-    tmp = out.with_name(out.name + ".tmp")
-    pq.write_table(table, tmp)
-    tmp.replace(out)
-    return out
+    return write_parquet_atomic(pa.Table.from_pylist(rows, schema=RESULT_SCHEMA), out)
 
 
 def _progress(total, initial, desc):
