@@ -11,12 +11,14 @@ Scene: a street canyon rendered analytically (ground, two façades, a far wall,
 sky above), image 2 moved forward/sideways and turned by a random amount per pair,
 so every pair of a batch has its own pose and its own co-visible set. Prints
 pairs/s (wall clock and per CPU-second of this process, the latter being less
-sensitive to other processes on a shared machine) and the ratio to NumPy.
+sensitive to other processes on a shared machine) and the ratio to NumPy; NumPy and the
+kernel are timed in turn over --rounds rounds and the medians are compared.
 """
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import time
 
 import numpy as np
@@ -77,11 +79,14 @@ def make_batch(B, W, H, seed=0):
 
 
 def timed(fn, repeat):
+    """Median wall and CPU seconds of one call over `repeat` calls (after one warm-up)."""
     fn()  # warm-up (and compile)
-    w, c = time.perf_counter(), time.process_time()
+    walls, cpus = [], []
     for _ in range(repeat):
+        w, c = time.perf_counter(), time.process_time()
         fn()
-    return (time.perf_counter() - w) / repeat, (time.process_time() - c) / repeat
+        walls.append(time.perf_counter() - w), cpus.append(time.process_time() - c)
+    return statistics.median(walls), statistics.median(cpus)
 
 
 def main():
@@ -89,14 +94,19 @@ def main():
     ap.add_argument("--sizes", default="400x225,800x450")
     ap.add_argument("--batches", default="1,8,32,64")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--numpy-pairs", type=int, default=8, help="pairs timed for the NumPy baseline")
+    ap.add_argument("--numpy-pairs", type=int, default=8, help="pairs timed for the NumPy baseline per round")
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="NumPy and the kernel are timed in turn this many times; medians are reported")
     ap.add_argument("--profile", action="store_true", help="print a torch.profiler table of one call")
     ap.add_argument("--no-normals", action="store_true", help="let pair_criteria compute normals from depth")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     backend = cv.backend_for(torch.device("cpu"), 64 * 2 * 400 * 225, 400 * 225)
+    kernel = ""
+    if backend == "native":
+        kernel = f", float32 kernel {os.environ.get('RUBIK_NATIVE_KERNEL', 'auto')} of {cv.native_float32_kernels()}"
     print(f"torch {torch.__version__}, {args.threads} threads, RUBIK_COVIS_BACKEND="
-          f"{os.environ.get('RUBIK_COVIS_BACKEND', 'auto')} -> {backend}")
+          f"{os.environ.get('RUBIK_COVIS_BACKEND', 'auto')} -> {backend}{kernel}")
     for size in args.sizes.split(","):
         W, H = map(int, size.split("x"))
         batches = [int(b) for b in args.batches.split(",")]
@@ -113,22 +123,24 @@ def main():
                     n1, n2 = (np.asarray(normals_from_depth(d, k)) for d, k in ((d1, k1), (d2, k2)))
                 cv.reference_pair_criteria(d1, d2, k1, k2, t, n1, n2)
 
-        w_np, c_np = timed(numpy_run, 1)
-        np_rate, np_rate_cpu = args.numpy_pairs / w_np, args.numpy_pairs / c_np
-        print(f"\n{W}×{H}: NumPy one pair at a time: {np_rate:8.1f} pairs/s wall, {np_rate_cpu:8.1f} pairs/CPU-s")
         crit = cv.pair_criteria(D1[:8], D2[:8], K1, K2, T[:8], None if N1 is None else N1[:8],
                                 None if N2 is None else N2[:8])
-        print("  sample criteria: overlap % " + " ".join(f"{x:.1f}" for x in crit.overlap_pct.tolist())
+        print(f"\n{W}×{H}: sample criteria: overlap % " + " ".join(f"{x:.1f}" for x in crit.overlap_pct.tolist())
               + " | scale " + " ".join(f"{x:.2f}" for x in crit.scale_ratio.tolist())
               + " | angle " + " ".join(f"{x:.1f}" for x in crit.viewpoint_deg.tolist()))
+        sl = lambda x, B: None if x is None else x[:B]
+        np_times, times = [], {B: [] for B in batches}
+        for _ in range(args.rounds):  # in turn, so that a slow spell of a shared machine hits both
+            np_times.append(timed(numpy_run, 1))
+            time.sleep(0.3)  # NumPy's BLAS threads busy-wait a while after a call; let them sleep
+            for B in batches:
+                run = lambda B=B: cv.pair_criteria(sl(D1, B), sl(D2, B), K1, K2, sl(T, B), sl(N1, B), sl(N2, B))
+                times[B].append(timed(run, max(3, min(15, 256 // B))))
+        np_rate = args.numpy_pairs / statistics.median(w for w, _ in np_times)
+        np_rate_cpu = args.numpy_pairs / statistics.median(c for _, c in np_times)
+        print(f"  NumPy one pair at a time: {np_rate:8.1f} pairs/s wall, {np_rate_cpu:8.1f} pairs/CPU-s")
         for B in batches:
-            sl = lambda x: None if x is None else x[:B]
-
-            def run():
-                cv.pair_criteria(sl(D1), sl(D2), K1, K2, sl(T), sl(N1), sl(N2))
-
-            repeat = max(2, min(20, 256 // B))
-            w, c = timed(run, repeat)
+            w, c = statistics.median(w for w, _ in times[B]), statistics.median(c for _, c in times[B])
             print(f"  B={B:3d}: {B / w:8.1f} pairs/s wall ({B / w / np_rate:6.1f}× NumPy), "
                   f"{B / c:8.1f} pairs/CPU-s ({B / c / np_rate_cpu:6.1f}× NumPy)")
         if args.profile:
@@ -136,7 +148,7 @@ def main():
 
             B = batches[-1]
             with profile() as prof:
-                cv.pair_criteria(D1[:B], D2[:B], K1, K2, T[:B], sl(N1), sl(N2))
+                cv.pair_criteria(D1[:B], D2[:B], K1, K2, T[:B], sl(N1, B), sl(N2, B))
             print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
 
 

@@ -27,10 +27,11 @@ is reduced algebraically to a handful of scalars:
 Backends (`RUBIK_COVIS_BACKEND=auto|native|compiled|eager`):
 
 - `native` (CPU default): `csrc/covisibility.cpp`, built on first use by
-  `rubik_dataset.native` and run on torch's thread budget. Same algebra in float64,
-  with early exit at the first failed test; per pixel it keeps only monotone keys of
-  the criteria (r², and sin²θ folded at 90°), so no square root or atan2 is taken per
-  pixel, and it takes exact medians from a per-pair histogram.
+  `rubik_dataset.native` and run on torch's thread budget, in the input's precision.
+  float32 runs an AVX-512 or AVX2 kernel where the CPU has one (`RUBIK_NATIVE_KERNEL=
+  auto|avx512|avx2|portable`, see `native_float32_kernels()`), else portable C++.
+  Per pixel it keeps only monotone keys of the criteria, so no square root or atan2
+  is taken per pixel, and it takes exact medians from a per-pair histogram.
 - `compiled`: the torch kernel below through `torch.compile` (CPU fallback when no
   C++ compiler is present and a call is large enough to pay for compiling).
 - `eager`: the same torch code, op by op; always used on CUDA.
@@ -297,15 +298,41 @@ def backend_for(device: torch.device, n_pixels: int, largest_image: int = 0) -> 
     return "compiled" if mode == "compiled" or n_pixels >= _COMPILE_MIN_PIXELS else "eager"
 
 
+_KERNEL_ENV = "RUBIK_NATIVE_KERNEL"  # auto | avx512 | avx2 | portable: the float32 native kernel
+_FLOAT32_KERNELS = ("avx512", "avx2", "portable")  # best first
+
+
 def _native_lib():
     lib = native.load("covisibility")
     if not getattr(lib, "_rubik_typed", False):
         ptr, i64, f64 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double
-        for fn in (lib.rubik_pair_criteria_f32, lib.rubik_pair_criteria_f64):
+        names = ["rubik_pair_criteria_f32", "rubik_pair_criteria_f64"]
+        names += [f"rubik_pair_criteria_f32_{k}" for k in _FLOAT32_KERNELS if hasattr(lib, f"rubik_pair_criteria_f32_{k}")]
+        for name in names:
+            fn = getattr(lib, name)
             fn.argtypes = [ptr] * 6 + [i64] * 6 + [f64] * 2 + [ptr] * 5
             fn.restype = ctypes.c_int
         lib._rubik_typed = True
     return lib
+
+
+def native_float32_kernels() -> list[str]:
+    """The float32 native kernels built for this CPU, best first (e.g. ['avx512', 'avx2',
+    'portable']); `RUBIK_NATIVE_KERNEL` picks one (default: the first). Raises
+    native.NativeUnavailable without a native build."""
+    lib = _native_lib()
+    return [k for k in _FLOAT32_KERNELS if hasattr(lib, f"rubik_pair_criteria_f32_{k}")]
+
+
+def _float32_kernel(lib):
+    want = os.environ.get(_KERNEL_ENV, "auto").lower()
+    if want == "auto":
+        return lib.rubik_pair_criteria_f32
+    built = native_float32_kernels()
+    if want not in built:
+        raise ValueError(f"{_KERNEL_ENV}={want!r}: expected auto or one of the kernels built for this CPU: "
+                         + ", ".join(built))
+    return getattr(lib, f"rubik_pair_criteria_f32_{want}")
 
 
 def _native_criteria(inp: _Inputs, P12, P21, n1, n2):
@@ -315,7 +342,7 @@ def _native_criteria(inp: _Inputs, P12, P21, n1, n2):
     lib = _native_lib()
     B, H1, W1 = inp.d1.shape
     _, H2, W2 = inp.d2.shape
-    fn = lib.rubik_pair_criteria_f32 if inp.dtype == torch.float32 else lib.rubik_pair_criteria_f64
+    fn = _float32_kernel(lib) if inp.dtype == torch.float32 else lib.rubik_pair_criteria_f64
     d1, d2 = inp.d1.contiguous(), inp.d2.contiguous()
     n1 = None if n1 is None else n1.to(inp.dtype).contiguous()
     n2 = None if n2 is None else n2.to(inp.dtype).contiguous()

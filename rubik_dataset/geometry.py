@@ -56,8 +56,12 @@ def check_rigid(T, name: str = "pose", atol: float = 1e-4) -> None:
         raise ValueError(f"{name}: pose contains non-finite values")
     R = t[..., :3, :3]
     eye = torch.eye(3, dtype=torch.float64, device=t.device)
-    err = (R.transpose(-1, -2) @ R - eye).abs().amax()
-    if err > atol or (torch.linalg.det(R) < 0).any():
+    # RᵀR and det R written elementwise: a LAPACK/BLAS call would wake a thread pool that
+    # then busy-waits beside the native co-visibility kernel (measured ~10 % slower)
+    gram = (R[..., :, :, None] * R[..., :, None, :]).sum(-3)
+    det = (R[..., 0, :] * torch.linalg.cross(R[..., 1, :], R[..., 2, :], dim=-1)).sum(-1)
+    err = (gram - eye).abs().amax()
+    if err > atol or (det < 0).any():
         raise ValueError(f"{name}: rotation part is not orthonormal with det +1 (max |RᵀR−I| = {float(err):.2e}); "
                          "expected a rigid cam_from_world / cam2_from_cam1 transform")
     bottom = torch.tensor([0, 0, 0, 1], dtype=torch.float64, device=t.device)

@@ -416,6 +416,92 @@ def test_native_medians_are_exact_on_ties_and_wide_spreads(native_kernel, monkey
     assert crit.viewpoint_deg == pytest.approx(ref[2], rel=1e-10)
 
 
+@pytest.fixture(params=["avx512", "avx2", "portable"])
+def float32_kernel(request, native_kernel, monkeypatch):
+    """Each float32 native kernel in turn (RUBIK_NATIVE_KERNEL); a SIMD kernel that this
+    CPU lacks (no AVX-512 or AVX2 under -march=native) is skipped."""
+    if request.param not in cv.native_float32_kernels():
+        pytest.skip(f"this CPU has no {request.param} kernel (built: {cv.native_float32_kernels()})")
+    monkeypatch.setenv("RUBIK_COVIS_BACKEND", "native")
+    monkeypatch.setenv("RUBIK_NATIVE_KERNEL", request.param)
+    return request.param
+
+
+@pytest.mark.parametrize("with_normals", [True, False])
+def test_native_float32_kernels_match_eager(float32_kernel, monkeypatch, with_normals):
+    """AVX-512, AVX2 and portable float32 kernels: the torch path's labels and criteria,
+    with widths that are not multiples of 8 or 16 (the SIMD tails), two sizes and
+    intrinsics, NaN / negative depth, a sky band and an occluder."""
+    w2, h2 = 90, 40
+    K2 = np.array([[70.0, 0, 44.0], [0, 65.0, 20.5], [0, 0, 1]])
+    scenes = [_random_scene(s, K2, h2, w2) for s in (13, 14, 15, 16)]
+    D1, D2, T, N1, N2 = (torch.from_numpy(np.stack(x)).float() for x in zip(*scenes))
+    D1[0, 10, 3:9] = float("nan")
+    D2[1, 20, :7] = -1.0
+    D2[2, 30, 5:9] = 0.0
+    if not with_normals:
+        N1 = N2 = None
+    args = (D1, D2, torch.from_numpy(K), torch.from_numpy(K2), T.double(), N1, N2)
+    nat = pair_criteria(*args)
+    eager = _backend_run(monkeypatch, "eager", *args)
+    assert torch.equal(eager.labels1, nat.labels1) and torch.equal(eager.labels2, nat.labels2)
+    assert len(torch.unique(nat.labels1)) == 4 and len(torch.unique(nat.labels2)) == 4
+    torch.testing.assert_close(eager.overlap_pct, nat.overlap_pct, rtol=0, atol=0)
+    torch.testing.assert_close(eager.scale_ratio, nat.scale_ratio, rtol=1e-6, atol=0)
+    torch.testing.assert_close(eager.viewpoint_deg, nat.viewpoint_deg, rtol=1e-5, atol=1e-6)
+
+
+def test_native_float32_kernels_exact_cases(float32_kernel):
+    """Every pixel co-visible (identity pose: the packed keys fill their buffers), pure
+    rotation (all keys tie in one bin) and a wide baseline, against closed forms and the
+    float64 SPEC transcription."""
+    f32 = lambda *xs: [np.asarray(x, np.float32) for x in xs]
+    w, h = 77, 29  # neither a multiple of 8 nor of 16
+    Kw = np.array([[60.0, 0, (w - 1) / 2], [0, 60.0, (h - 1) / 2], [0, 0, 1]])
+    D = np.asarray(plane_depth([0.1, 0.05, 1], 9.0, Kw, h, w), np.float32)
+    N = np.asarray(plane_normals([0.1, 0.05, 1], 9.0, h, w), np.float32)
+    crit = pair_criteria(D, D, Kw, Kw, np.eye(4), N, N)
+    assert (crit.labels1 == COVISIBLE).all() and (crit.labels2 == COVISIBLE).all()
+    assert crit.overlap_pct == 100.0 and crit.scale_ratio == 1.0 and crit.viewpoint_deg == 0.0
+    T = pose_from_centre(rot_y(10.0), [0, 0, 0])
+    crit = pair_criteria(*f32(*plane_pair([0.1, 0, 1], 10.0, T)[:2]), K, K, T, *f32(*plane_pair([0.1, 0, 1], 10.0, T)[2:]))
+    assert crit.scale_ratio == pytest.approx(1.0, abs=1e-6) and crit.viewpoint_deg == pytest.approx(0.0, abs=1e-3)
+    T = pose_from_centre(rot_y(-40.0), [3.0, 0.5, 4.0])
+    D1, D2, N1, N2 = plane_pair([0.3, 0.1, 1], 12.0, T)
+    ref = cv.reference_pair_criteria(D1, D2, K, K, T, N1, N2)
+    crit = pair_criteria(*f32(D1, D2), K, K, T, *f32(N1, N2))
+    assert ref[0] > 5 and (crit.labels1 == ref[3]).all() and (crit.labels2 == ref[4]).all()
+    assert crit.scale_ratio == pytest.approx(ref[1], rel=2e-6)
+    assert crit.viewpoint_deg == pytest.approx(ref[2], rel=2e-6)
+
+
+def test_native_float32_kernels_obtuse_viewpoints(float32_kernel):
+    """Two cameras facing each other over a ground plane: the co-visible ground between
+    them is seen from opposite sides, so most viewpoint angles exceed 90° (the second
+    half of the angle key, cot²θ), and the median is > 90°."""
+    ground_n, ground_d = [0.0, -1.0, 0.0], -1.6  # y = 1.6 m below camera 1 (y down)
+    T = pose_from_centre(rot_y(180.0), [0.0, 0.0, 14.0])  # camera 2 at z = 14 m, looking back
+    n2, d2 = plane_in_cam2(ground_n, ground_d, T)
+    D1, D2 = plane_depth(ground_n, ground_d), plane_depth(n2, d2)
+    N1, N2 = plane_normals(ground_n, ground_d), plane_normals(n2, d2)
+    ref = cv.reference_pair_criteria(D1, D2, K, K, T, N1, N2)
+    crit = pair_criteria(*(np.asarray(x, np.float32) for x in (D1, D2)), K, K, T,
+                         *(np.asarray(x, np.float32) for x in (N1, N2)))
+    assert ref[0] > 10 and ref[2] > 120
+    assert (crit.labels1 == ref[3]).all() and (crit.labels2 == ref[4]).all()
+    assert crit.scale_ratio == pytest.approx(ref[1], rel=2e-6)
+    assert crit.viewpoint_deg == pytest.approx(ref[2], rel=2e-6)
+
+
+def test_native_kernel_choice_is_checked(native_kernel, monkeypatch):
+    assert cv.native_float32_kernels()[-1] == "portable"
+    monkeypatch.setenv("RUBIK_COVIS_BACKEND", "native")
+    monkeypatch.setenv("RUBIK_NATIVE_KERNEL", "sse9")
+    D = np.asarray(plane_depth([0, 0, 1], 10.0), np.float32)
+    with pytest.raises(ValueError, match="RUBIK_NATIVE_KERNEL='sse9': expected auto or one of .*portable"):
+        pair_criteria(D, D, K, K, np.eye(4))
+
+
 def test_native_threads_do_not_change_results(native_kernel, monkeypatch):
     scenes = [_random_scene(s) for s in range(16, 23)]
     D1, D2, T, N1, N2 = (torch.from_numpy(np.stack(x)).float() for x in zip(*scenes))
@@ -483,7 +569,7 @@ def test_native_build_is_cached_and_build_errors_are_reported(native_kernel, mon
     monkeypatch.setattr(native, "_libs", {})
     monkeypatch.setattr(native, "_failed", {})
     lib = native.load("covisibility")
-    assert lib.rubik_native_abi_version() == 1
+    assert lib.rubik_native_abi_version() == 2
     (built,) = (tmp_path / "cache").glob("covisibility-*.so")
     stamp = built.stat().st_mtime_ns
     native._libs.clear()
@@ -495,7 +581,7 @@ def test_native_build_is_cached_and_build_errors_are_reported(native_kernel, mon
     damaged = native._build("covisibility")
     damaged.write_bytes(b"not a shared library")
     native._libs.clear()
-    assert native.load("covisibility").rubik_native_abi_version() == 1
+    assert native.load("covisibility").rubik_native_abi_version() == 2
     assert damaged.read_bytes()[:4] == b"\x7fELF"
     src = tmp_path / "src"
     src.mkdir()
