@@ -328,7 +328,7 @@ int64_t direction_avx2(const float* __restrict ds, const float* __restrict dd, c
                        const double* pd, int64_t Hs, int64_t Ws, int64_t Hd, int64_t Wd, double tau_,
                        double sin_eps_, uint8_t* __restrict lab, uint32_t* __restrict rk, uint32_t* __restrict ak,
                        int64_t n, int32_t* __restrict hr, int32_t* __restrict ha, int32_t* __restrict br,
-                       int32_t* __restrict ba) {
+                       int32_t* __restrict ba, float* __restrict rowbuf) {
   float p[21];
   for (int i = 0; i < 21; ++i) p[i] = static_cast<float>(pd[i]);
   const float inf_s = std::numeric_limits<float>::infinity();
@@ -366,7 +366,14 @@ int64_t direction_avx2(const float* __restrict ds, const float* __restrict dd, c
     return _mm_loadh_pi(_mm_castpd_ps(_mm_load_sd(reinterpret_cast<const double*>(dd + o))),
                         reinterpret_cast<const __m64*>(dd_below + o));
   };
-  alignas(32) uint32_t off[8];
+  const __m256i lane_bit = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+  // row buffers between the two stages: per pixel tap offset, weights and 1 / z; per block masks
+  uint32_t* off_row = reinterpret_cast<uint32_t*>(rowbuf);
+  float* fu_row = rowbuf + (Ws + 16);
+  float* fv_row = fu_row + (Ws + 16);
+  float* iz_row = fv_row + (Ws + 16);
+  uint8_t* in_row = reinterpret_cast<uint8_t*>(iz_row + (Ws + 16));
+  uint8_t* valid_row = in_row + (Ws / 8 + 1);
   warm(dd, Hd * Wd);
   for (int64_t v = 0; v < Hs; ++v) {
     const float dv = static_cast<float>(v);
@@ -378,8 +385,9 @@ int64_t direction_avx2(const float* __restrict ds, const float* __restrict dd, c
     uint32_t* __restrict rrow = rk + n;  // this row's keys go here, packed
     uint32_t* __restrict krow = ak + n;
     int64_t m = 0;
-    int64_t u = 0;
-    for (; u < W8; u += 8) {
+    // stage 1: project each block, label those outside, keep where the others land (two
+    // stages keep each loop's dependency chain short, see direction_avx512)
+    for (int64_t u = 0; u < W8; u += 8) {
       if (NORMALS) {
         _mm_prefetch(reinterpret_cast<const char*>(nrow + 3 * Ws + 3 * u), _MM_HINT_T0);
         _mm_prefetch(reinterpret_cast<const char*>(nrow + 3 * Ws + 3 * u + 16), _MM_HINT_T0);
@@ -399,9 +407,10 @@ int64_t direction_avx2(const float* __restrict ds, const float* __restrict dd, c
       inside = _mm256_and_ps(inside, _mm256_and_ps(_mm256_cmp_ps(u2, lo, _CMP_GE_OQ), _mm256_cmp_ps(u2, umax_e, _CMP_LE_OQ)));
       inside = _mm256_and_ps(inside, _mm256_and_ps(_mm256_cmp_ps(v2, lo, _CMP_GE_OQ), _mm256_cmp_ps(v2, vmax_e, _CMP_LE_OQ)));
       const uint32_t mi = _mm256_movemask_ps(inside), mv = _mm256_movemask_ps(valid);
-      // label bytes: 1 per inside pixel, +1 if co-visible (below), 3 without depth
-      const uint64_t lab_base = _pdep_u64(mi, ONES) + 3 * _pdep_u64(~mv & 0xffu, ONES);
+      in_row[u / 8] = static_cast<uint8_t>(mi);
+      valid_row[u / 8] = static_cast<uint8_t>(mv);
       if (mi == 0) {  // the whole block is outside (or has no depth): nothing to sample
+        const uint64_t lab_base = 3 * _pdep_u64(~mv & 0xffu, ONES);
         std::memcpy(lrow + u, &lab_base, 8);
         continue;
       }
@@ -410,9 +419,29 @@ int64_t direction_avx2(const float* __restrict ds, const float* __restrict dd, c
       const __m256 vc = _mm256_min_ps(_mm256_max_ps(_mm256_and_ps(inside, v2), zero), vmax);
       const __m256i iu = _mm256_min_epi32(_mm256_cvttps_epi32(uc), iu_max);
       const __m256i iv = _mm256_min_epi32(_mm256_cvttps_epi32(vc), iv_max);
-      const __m256 fu = _mm256_sub_ps(uc, _mm256_cvtepi32_ps(iu)), fv = _mm256_sub_ps(vc, _mm256_cvtepi32_ps(iv));
-      const __m256i o = _mm256_add_epi32(_mm256_mullo_epi32(iv, wd), iu);
-      _mm256_store_si256(reinterpret_cast<__m256i*>(off), o);  // read back as scalars (cheaper than extracts)
+      _mm256_storeu_ps(fu_row + u, _mm256_sub_ps(uc, _mm256_cvtepi32_ps(iu)));
+      _mm256_storeu_ps(fv_row + u, _mm256_sub_ps(vc, _mm256_cvtepi32_ps(iv)));
+      _mm256_storeu_ps(iz_row + u, iz);
+      _mm256_storeu_si256(reinterpret_cast<__m256i*>(off_row + u), _mm256_add_epi32(_mm256_mullo_epi32(iv, wd), iu));
+    }
+    // stage 2: sample, test, label and key the blocks that have pixels inside
+    for (int64_t u = 0; u < W8; u += 8) {
+      const uint32_t mi = in_row[u / 8];
+      if (mi == 0) continue;
+      const uint32_t mv = valid_row[u / 8];
+      // label bytes: 1 per inside pixel, +1 if co-visible (below), 3 without depth
+      const uint64_t lab_base = _pdep_u64(mi, ONES) + 3 * _pdep_u64(~mv & 0xffu, ONES);
+      const __m256 d0 = _mm256_loadu_ps(drow + u);
+      const __m256 d = _mm256_blendv_ps(one, d0, valid_of(d0));
+      const __m256 du = _mm256_add_ps(_mm256_set1_ps(static_cast<float>(u)), lane);
+      const __m256 x = _mm256_fmadd_ps(d, _mm256_fmadd_ps(a0, du, bx), tx);
+      const __m256 y = _mm256_fmadd_ps(d, _mm256_fmadd_ps(a3, du, by), ty);
+      const __m256 z = _mm256_fmadd_ps(d, _mm256_fmadd_ps(a6, du, bz), tz);
+      const __m256 iz = _mm256_loadu_ps(iz_row + u);
+      const __m256 fu = _mm256_loadu_ps(fu_row + u), fv = _mm256_loadu_ps(fv_row + u);
+      const __m256 inside = _mm256_castsi256_ps(_mm256_cmpeq_epi32(
+          _mm256_and_si256(_mm256_set1_epi32(static_cast<int32_t>(mi)), lane_bit), lane_bit));
+      const uint32_t* off = off_row + u;
       const __m256 A0 = _mm256_insertf128_ps(_mm256_castps128_ps256(taps4(off[0])), taps4(off[4]), 1);
       const __m256 A1 = _mm256_insertf128_ps(_mm256_castps128_ps256(taps4(off[1])), taps4(off[5]), 1);
       const __m256 A2 = _mm256_insertf128_ps(_mm256_castps128_ps256(taps4(off[2])), taps4(off[6]), 1);
@@ -477,7 +506,7 @@ int64_t direction_avx2(const float* __restrict ds, const float* __restrict dd, c
         m += _mm_popcnt_u32(mc);
       }
     }
-    for (; u < Ws; ++u) {  // the last Ws % 8 pixels, one at a time, the same tests
+    for (int64_t u = W8; u < Ws; ++u) {  // the last Ws % 8 pixels, one at a time, the same tests
       const float d0 = drow[u];
       const bool valid = (d0 > 0) & (d0 < inf_s);
       const float d = valid ? d0 : 1.0f, du = static_cast<float>(u);
@@ -795,8 +824,7 @@ int64_t direction_simd(const float* ds, const float* dd, const float* ns, const 
     return direction_avx512<NORMALS>(ds, dd, ns, p, Hs, Ws, Hd, Wd, tau, sin_eps, lab, rk, ak, n, hr, ha, br, ba,
                                      rowbuf);
 #endif
-  (void)rowbuf;
-  return direction_avx2<NORMALS>(ds, dd, ns, p, Hs, Ws, Hd, Wd, tau, sin_eps, lab, rk, ak, n, hr, ha, br, ba);
+  return direction_avx2<NORMALS>(ds, dd, ns, p, Hs, Ws, Hd, Wd, tau, sin_eps, lab, rk, ak, n, hr, ha, br, ba, rowbuf);
 }
 
 // pair_criteria for float32 with the SIMD kernels (ISA 2: AVX2, 512: AVX-512).
