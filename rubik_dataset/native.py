@@ -131,19 +131,41 @@ if hasattr(os, "register_at_fork"):
 def parallel_chunks(fn, n: int, threads: int | None = None) -> None:
     """Call fn(start, stop) over [0, n) in contiguous chunks on up to `threads`
     threads (default: torch.get_num_threads()), so native calls respect the same
-    thread budget as torch. Small chunks balance pairs of uneven cost."""
+    thread budget as torch. Chunks are small and handed out on demand (the calling
+    thread works too), so pairs of uneven cost still keep every thread busy."""
     global _pool, _pool_size
     threads = max(1, min(threads or torch.get_num_threads(), n))
     if threads == 1:
         fn(0, n)
         return
     with _lock:
-        if _pool is None or _pool_size != threads:
+        if _pool is None or _pool_size != threads - 1:
             if _pool is not None:
                 _pool.shutdown(wait=False)
-            _pool, _pool_size = ThreadPoolExecutor(threads, thread_name_prefix="rubik-native"), threads
+            _pool, _pool_size = ThreadPoolExecutor(threads - 1, thread_name_prefix="rubik-native"), threads - 1
         pool = _pool
-    step = max(1, -(-n // (4 * threads)))
-    futures = [pool.submit(fn, s, min(s + step, n)) for s in range(0, n, step)]
+    step = max(1, n // (16 * threads))
+    starts = iter(range(0, n, step))
+    take = threading.Lock()
+    failed = threading.Event()
+
+    def worker() -> None:
+        while not failed.is_set():
+            with take:
+                start = next(starts, None)
+            if start is None:
+                return
+            try:
+                fn(start, min(start + step, n))
+            except BaseException:
+                failed.set()  # the others stop after their current chunk
+                raise
+
+    futures = [pool.submit(worker) for _ in range(threads - 1)]
+    try:
+        worker()
+    finally:
+        for f in futures:
+            f.exception()  # wait for all, even when this thread's chunk failed
     for f in futures:
         f.result()  # re-raises a chunk's error
