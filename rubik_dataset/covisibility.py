@@ -43,6 +43,7 @@ import ctypes
 import math
 import numbers
 import os
+import threading
 import warnings
 from dataclasses import dataclass
 
@@ -312,6 +313,15 @@ def _native_lib():
             fn = getattr(lib, name)
             fn.argtypes = [ptr] * 6 + [i64] * 6 + [f64] * 2 + [ptr] * 5
             fn.restype = ctypes.c_int
+        for k in _FLOAT32_KERNELS:  # one direction of one pair (SIMD kernels)
+            if hasattr(lib, f"rubik_direction_f32_{k}"):
+                fn = getattr(lib, f"rubik_direction_f32_{k}")
+                fn.argtypes = [ptr] * 4 + [i64] * 4 + [f64] * 2 + [ptr] * 4
+                fn.restype = i64
+        if hasattr(lib, "rubik_medians_f32"):
+            lib.rubik_medians_f32.argtypes = [ptr, ptr, i64, ptr, ptr, i64, ptr, ptr, ptr, ptr]
+            lib.rubik_medians_f32.restype = ctypes.c_int
+            lib.rubik_hist_size.restype = i64
         lib._rubik_typed = True
     return lib
 
@@ -324,25 +334,40 @@ def native_float32_kernels() -> list[str]:
     return [k for k in _FLOAT32_KERNELS if hasattr(lib, f"rubik_pair_criteria_f32_{k}")]
 
 
-def _float32_kernel(lib):
+def _float32_kernel_name() -> str:
     want = os.environ.get(_KERNEL_ENV, "auto").lower()
-    if want == "auto":
-        return lib.rubik_pair_criteria_f32
     built = native_float32_kernels()
+    if want == "auto":
+        return built[0]
     if want not in built:
         raise ValueError(f"{_KERNEL_ENV}={want!r}: expected auto or one of the kernels built for this CPU: "
                          + ", ".join(built))
-    return getattr(lib, f"rubik_pair_criteria_f32_{want}")
+    return want
+
+
+_scratch = threading.local()  # per calling thread: key buffers of the split-direction path
+# Below this many pixels per pair, handing one direction to another thread costs about what
+# it saves (measured: 400×225 no gain, 800×450 1.4× for a single pair).
+_SPLIT_MIN_PIXELS = 2**18
+
+
+def _scratch_int32(n: int) -> torch.Tensor:
+    buf = getattr(_scratch, "buf", None)
+    if buf is None or buf.numel() < n:
+        buf = _scratch.buf = torch.empty(n, dtype=torch.int32)
+    return buf[:n]
 
 
 def _native_criteria(inp: _Inputs, P12, P21, n1, n2):
-    """Labels and criteria of all pairs with the native kernel (pairs split over threads).
+    """Labels and criteria of all pairs with the native kernel (pairs split over threads;
+    with fewer pairs than threads and large maps, the two directions of each pair run on
+    two threads).
     Returns labels1 (B, H1, W1), labels2 (B, H2, W2) uint8, |C12| + |C21| (B,) int64,
     scale ratio and angle (B,) float64."""
     lib = _native_lib()
     B, H1, W1 = inp.d1.shape
     _, H2, W2 = inp.d2.shape
-    fn = _float32_kernel(lib) if inp.dtype == torch.float32 else lib.rubik_pair_criteria_f64
+    kernel = _float32_kernel_name() if inp.dtype == torch.float32 else "f64"
     d1, d2 = inp.d1.contiguous(), inp.d2.contiguous()
     n1 = None if n1 is None else n1.to(inp.dtype).contiguous()
     n2 = None if n2 is None else n2.to(inp.dtype).contiguous()
@@ -352,6 +377,11 @@ def _native_criteria(inp: _Inputs, P12, P21, n1, n2):
     count = torch.empty(B, dtype=torch.int64)
     scale, angle = torch.empty(B, dtype=torch.float64), torch.empty(B, dtype=torch.float64)
     ptr = lambda x: None if x is None else x.data_ptr()
+    if (B < torch.get_num_threads() and H1 * W1 + H2 * W2 >= _SPLIT_MIN_PIXELS
+            and hasattr(lib, f"rubik_direction_f32_{kernel}")):
+        _native_directions(lib, kernel, inp, (d1, d2, n1, n2, P12, P21), (lab1, lab2, count, scale, angle))
+        return lab1, lab2, count, scale, angle
+    fn = getattr(lib, f"rubik_pair_criteria_{'f64' if kernel == 'f64' else 'f32_' + kernel}")
     args = [ptr(x) for x in (d1, d2, n1, n2, P12, P21)]
     outs = [ptr(x) for x in (lab1, lab2, count, scale, angle)]
 
@@ -361,6 +391,45 @@ def _native_criteria(inp: _Inputs, P12, P21, n1, n2):
 
     native.parallel_chunks(chunk, B)
     return lab1, lab2, count, scale, angle
+
+
+def _native_directions(lib, kernel: str, inp: _Inputs, ins, outs) -> None:
+    """The native float32 path with each pair's two directions as separate tasks (for
+    batches smaller than the thread count): every task fills its own keys and histogram,
+    then one call per pair merges them into the medians."""
+    d1, d2, n1, n2, P12, P21 = ins
+    lab1, lab2, count, scale, angle = outs
+    B, H1, W1 = d1.shape
+    _, H2, W2 = d2.shape
+    direction = getattr(lib, f"rubik_direction_f32_{kernel}")
+    nh, nk = lib.rubik_hist_size(), max(H1 * W1, H2 * W2) + 16
+    per_task = 2 * nk + nh  # keys r², keys θ, histogram
+    scratch = _scratch_int32(2 * B * per_task)
+    base, item = scratch.data_ptr(), scratch.element_size()
+    at = lambda t, k: base + (t * per_task + k) * item  # task t's buffer k (0: r², nk: θ, 2 nk: histogram)
+    found = [0] * (2 * B)
+
+    def task(t0: int, t1: int) -> None:
+        for t in range(t0, t1):
+            b, second = divmod(t, 2)
+            if second:
+                src, dst, nrm, P, lab, Hs, Ws, Hd, Wd = d2, d1, n2, P21, lab2, H2, W2, H1, W1
+            else:
+                src, dst, nrm, P, lab, Hs, Ws, Hd, Wd = d1, d2, n1, P12, lab1, H1, W1, H2, W2
+            n = direction(src[b].data_ptr(), dst[b].data_ptr(), None if nrm is None else nrm[b].data_ptr(),
+                          P[b].data_ptr(), Hs, Ws, Hd, Wd, inp.tau, inp.sin_eps, lab[b].data_ptr(),
+                          at(t, 0), at(t, nk), at(t, 2 * nk))
+            if n < 0:
+                raise MemoryError(f"rubik_dataset.covisibility: no memory for the scratch of pair {b}")
+            found[t] = n
+
+    native.parallel_chunks(task, 2 * B)
+    for b in range(B):
+        t, u = 2 * b, 2 * b + 1
+        if lib.rubik_medians_f32(at(t, 0), at(t, nk), found[t], at(u, 0), at(u, nk), found[u], at(t, 2 * nk),
+                                 at(u, 2 * nk), scale.data_ptr() + 8 * b, angle.data_ptr() + 8 * b) != 0:
+            raise MemoryError(f"rubik_dataset.covisibility: no memory for the medians of pair {b}")
+        count[b] = found[t] + found[u]
 
 
 def _run(fn, *args):

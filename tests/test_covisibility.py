@@ -519,6 +519,34 @@ def test_native_threads_do_not_change_results(native_kernel, monkeypatch):
         assert torch.equal(getattr(one, f), getattr(three, f)), f
 
 
+def test_native_small_batches_split_directions_over_threads(native_kernel, monkeypatch):
+    """Fewer pairs than threads: each pair's two directions run as separate tasks; the
+    results are bit-identical to the one-task-per-pair path."""
+    scenes = [_random_scene(s) for s in (26, 27, 28)]
+    D1, D2, T, N1, N2 = (torch.from_numpy(np.stack(x)).float() for x in zip(*scenes))
+    args = (D1, D2, torch.from_numpy(K), torch.from_numpy(K), T.double(), N1, N2)
+    monkeypatch.setenv("RUBIK_COVIS_BACKEND", "native")
+    monkeypatch.setattr(cv, "_SPLIT_MIN_PIXELS", 0)  # these maps are small
+    calls = []
+    split = cv._native_directions
+    monkeypatch.setattr(cv, "_native_directions", lambda *a: (calls.append(1), split(*a)))
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        whole = pair_criteria(*args)
+        torch.set_num_threads(4)
+        halves = pair_criteria(*args)
+        single = pair_criteria(*(x[1] for x in args[:2]), K, K, T[1].double(), N1[1], N2[1])
+    finally:
+        torch.set_num_threads(threads)
+    simd = cv.native_float32_kernels()[0] != "portable"
+    assert len(calls) == (2 if simd else 0)
+    for f in ("labels1", "labels2", "overlap_pct", "scale_ratio", "viewpoint_deg"):
+        assert torch.equal(getattr(whole, f), getattr(halves, f)), f
+    assert single.scale_ratio == float(whole.scale_ratio[1]) and single.viewpoint_deg == float(whole.viewpoint_deg[1])
+    assert (single.labels1 == whole.labels1[1].numpy()).all()
+
+
 def _in_forked_child(args):
     # as a DataLoader worker does (torch's OpenMP pool does not survive a fork)
     torch.set_num_threads(1)

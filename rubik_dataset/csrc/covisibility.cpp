@@ -23,6 +23,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <limits>
+#include <utility>
 // SIMD kernels for float32, chosen at compile time by what -march=native offers
 #if defined(__AVX2__) && defined(__FMA__) && defined(__BMI2__) && defined(__POPCNT__)
 #include <immintrin.h>
@@ -557,12 +558,13 @@ int64_t direction_avx2(const float* __restrict ds, const float* __restrict dd, c
   return n;
 }
 
-// The two middle order statistics (ranks (n-1)/2 and n/2) of keys[0:n] given their
-// histogram (bin_of monotone); buf has room for n + 8 keys.
+// The two middle order statistics (ranks (n-1)/2 and n/2) of the keys keys[0:n] and
+// keys2[0:n2] together, given their histogram (bin_of monotone); buf has room for all
+// of them + 8.
 template <int (*bin_of)(uint32_t)>
-void middle_pair_u32(const uint32_t* keys, int64_t n, const int32_t* hist, int nb, uint32_t* buf, uint32_t* lo,
-                     uint32_t* hi) {
-  const int64_t k_lo = (n - 1) / 2, k_hi = n / 2;
+void middle_pair_u32(const uint32_t* keys, int64_t n, const uint32_t* keys2, int64_t n2, const int32_t* hist, int nb,
+                     uint32_t* buf, uint32_t* lo, uint32_t* hi) {
+  const int64_t k_lo = (n + n2 - 1) / 2, k_hi = (n + n2) / 2;
   int64_t cum = 0, before = 0;
   int b_lo = -1, b_hi = nb - 1;
   for (int b = 0; b < nb; ++b) {
@@ -587,20 +589,23 @@ void middle_pair_u32(const uint32_t* keys, int64_t n, const int32_t* hist, int n
   const __m256i first_s = _mm256_set1_epi32(static_cast<int32_t>(first ^ 0x80000000u));
   const __m256i last_s = _mm256_set1_epi32(static_cast<int32_t>(last ^ 0x80000000u));
   const uint64_t ONES = 0x0101010101010101ull;
-  int64_t m = 0, i = 0;
-  for (; i + 8 <= n; i += 8) {
-    const __m256i k = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(keys + i));
-    const __m256i s = _mm256_xor_si256(k, flip);
-    const __m256i out = _mm256_or_si256(_mm256_cmpgt_epi32(first_s, s), _mm256_cmpgt_epi32(s, last_s));
-    const uint32_t mask = ~_mm256_movemask_ps(_mm256_castsi256_ps(out)) & 0xffu;  // first <= k <= last
-    const uint64_t sel = _pext_u64(0x0706050403020100ull, _pdep_u64(mask, ONES) * 0xff);
-    const __m256i perm = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(static_cast<long long>(sel)));
-    _mm256_storeu_si256(reinterpret_cast<__m256i*>(buf + m), _mm256_permutevar8x32_epi32(k, perm));
-    m += _mm_popcnt_u32(mask);
-  }
-  for (; i < n; ++i) {
-    buf[m] = keys[i];
-    m += (keys[i] >= first) & (keys[i] <= last);
+  int64_t m = 0;
+  for (const auto& [seg, len] : {std::pair<const uint32_t*, int64_t>{keys, n}, {keys2, n2}}) {
+    int64_t i = 0;
+    for (; i + 8 <= len; i += 8) {
+      const __m256i k = _mm256_loadu_si256(reinterpret_cast<const __m256i*>(seg + i));
+      const __m256i s = _mm256_xor_si256(k, flip);
+      const __m256i out = _mm256_or_si256(_mm256_cmpgt_epi32(first_s, s), _mm256_cmpgt_epi32(s, last_s));
+      const uint32_t mask = ~_mm256_movemask_ps(_mm256_castsi256_ps(out)) & 0xffu;  // first <= k <= last
+      const uint64_t sel = _pext_u64(0x0706050403020100ull, _pdep_u64(mask, ONES) * 0xff);
+      const __m256i perm = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(static_cast<long long>(sel)));
+      _mm256_storeu_si256(reinterpret_cast<__m256i*>(buf + m), _mm256_permutevar8x32_epi32(k, perm));
+      m += _mm_popcnt_u32(mask);
+    }
+    for (; i < len; ++i) {
+      buf[m] = seg[i];
+      m += (seg[i] >= first) & (seg[i] <= last);
+    }
   }
   const int64_t j = k_lo - before;
   std::nth_element(buf, buf + j, buf + m);
@@ -827,48 +832,70 @@ int64_t direction_simd(const float* ds, const float* dd, const float* ns, const 
   return direction_avx2<NORMALS>(ds, dd, ns, p, Hs, Ws, Hd, Wd, tau, sin_eps, lab, rk, ak, n, hr, ha, br, ba, rowbuf);
 }
 
-// pair_criteria for float32 with the SIMD kernels (ISA 2: AVX2, 512: AVX-512).
+constexpr int64_t SLACK = 16;  // vector stores of packed keys may write up to 16 lanes past the count
+constexpr int64_t HIST_SIZE = NCOPY * (NB_R + NB_A2);
+
+// One direction of one pair with the SIMD kernel ISA (2: AVX2, 512: AVX-512): labels, and
+// the keys of its co-visible pixels appended at rk[n:], ak[n:] (room for Hs·Ws + SLACK more)
+// and counted in hist (HIST_SIZE). Returns the new key count, or -1 without memory.
+template <int ISA>
+int64_t direction_f32(const float* ds, const float* dd, const float* ns, const double* P, int64_t Hs, int64_t Ws,
+                      int64_t Hd, int64_t Wd, double tau, double sin_eps, uint8_t* lab, uint32_t* rk, uint32_t* ak,
+                      int64_t n, int32_t* hist) {
+  // one row's histogram bins of each key, and the stage buffers of a row (5 (Ws + SLACK))
+  int32_t* br = thread_scratch<int32_t, 4>(7 * (Ws + SLACK));
+  if (br == nullptr) return -1;
+  int32_t* ba = br + Ws + SLACK;
+  float* rowbuf = reinterpret_cast<float*>(ba + Ws + SLACK);
+  int32_t *hr = hist, *ha = hist + NCOPY * NB_R;
+  return ns ? direction_simd<ISA, true>(ds, dd, ns, P, Hs, Ws, Hd, Wd, tau, sin_eps, lab, rk, ak, n, hr, ha, br, ba, rowbuf)
+            : direction_simd<ISA, false>(ds, dd, ns, P, Hs, Ws, Hd, Wd, tau, sin_eps, lab, rk, ak, n, hr, ha, br, ba, rowbuf);
+}
+
+// Median scale ratio and angle of the keys rk/ak[0:n] and rk2/ak2[0:n2] (NaN for none), from
+// their summed histograms hist (+ hist2 when given; both are consumed). Returns 0, or -1.
+int medians_f32(const uint32_t* rk, const uint32_t* ak, int64_t n, const uint32_t* rk2, const uint32_t* ak2,
+                int64_t n2, int32_t* hist, const int32_t* hist2, double* scale, double* angle) {
+  if (n + n2 == 0) {
+    *scale = *angle = NAN;
+    return 0;
+  }
+  uint32_t* buf = thread_scratch<uint32_t, 5>(n + n2 + SLACK);  // the median candidates
+  if (buf == nullptr) return -1;
+  if (hist2 != nullptr)
+    for (int64_t i = 0; i < HIST_SIZE; ++i) hist[i] += hist2[i];
+  int32_t *hr = hist, *ha = hist + NCOPY * NB_R;
+  fold_copies(hr, NB_R);
+  fold_copies(ha, NB_A2);
+  uint32_t lo, hi;
+  middle_pair_u32<bin_ratio_key>(rk, n, rk2, n2, hr, NB_R, buf, &lo, &hi);
+  *scale = (ratio_of_key(lo) + ratio_of_key(hi)) / 2;
+  middle_pair_u32<bin_angle_key>(ak, n, ak2, n2, ha, NB_A2, buf, &lo, &hi);
+  *angle = (angle_of_key(lo) + angle_of_key(hi)) / 2;
+  return 0;
+}
+
+// pair_criteria for float32 with the SIMD kernel ISA.
 template <int ISA>
 int pair_criteria_simd(const float* d1, const float* d2, const float* n1, const float* n2, const double* P12,
                        const double* P21, int64_t b0, int64_t b1, int64_t H1, int64_t W1, int64_t H2, int64_t W2,
                        double tau, double sin_eps, uint8_t* lab1, uint8_t* lab2, int64_t* count, double* scale,
                        double* angle) {
-  constexpr int64_t SLACK = 16;  // vector stores of packed keys may write up to 16 lanes past the count
-  const int64_t N1 = H1 * W1, N2 = H2 * W2, N = N1 + N2, W = std::max(W1, W2);
-  // keys r² and θ of both directions, median candidates, and one row's histogram bins of each
-  uint32_t* rk = thread_scratch<uint32_t, 2>(3 * (N + SLACK) + 7 * (W + SLACK));
-  int32_t* hist = thread_scratch<int32_t, 3>(NCOPY * (NB_R + NB_A2));
+  const int64_t N1 = H1 * W1, N2 = H2 * W2, N = N1 + N2;
+  // keys r² and θ of both directions, and their histograms
+  uint32_t* rk = thread_scratch<uint32_t, 2>(2 * (N + SLACK));
+  int32_t* hist = thread_scratch<int32_t, 3>(HIST_SIZE);
   if (rk == nullptr || hist == nullptr) return -1;
   uint32_t* ak = rk + N + SLACK;
-  uint32_t* buf = ak + N + SLACK;
-  int32_t* br = reinterpret_cast<int32_t*>(buf + N + SLACK);
-  int32_t* ba = br + W + SLACK;
-  float* rowbuf = reinterpret_cast<float*>(ba + W + SLACK);  // 5 (W + SLACK): stage buffers of a row
-  int32_t *hr = hist, *ha = hist + NCOPY * NB_R;
   for (int64_t b = b0; b < b1; ++b) {
-    std::memset(hist, 0, NCOPY * (NB_R + NB_A2) * sizeof(int32_t));
-    const float* s1 = n1 ? n1 + 3 * b * N1 : nullptr;
-    const float* s2 = n2 ? n2 + 3 * b * N2 : nullptr;
-    int64_t n = s1 ? direction_simd<ISA, true>(d1 + b * N1, d2 + b * N2, s1, P12 + 21 * b, H1, W1, H2, W2, tau,
-                                               sin_eps, lab1 + b * N1, rk, ak, 0, hr, ha, br, ba, rowbuf)
-                   : direction_simd<ISA, false>(d1 + b * N1, d2 + b * N2, s1, P12 + 21 * b, H1, W1, H2, W2, tau,
-                                                sin_eps, lab1 + b * N1, rk, ak, 0, hr, ha, br, ba, rowbuf);
-    n = s2 ? direction_simd<ISA, true>(d2 + b * N2, d1 + b * N1, s2, P21 + 21 * b, H2, W2, H1, W1, tau, sin_eps,
-                                       lab2 + b * N2, rk, ak, n, hr, ha, br, ba, rowbuf)
-           : direction_simd<ISA, false>(d2 + b * N2, d1 + b * N1, s2, P21 + 21 * b, H2, W2, H1, W1, tau, sin_eps,
-                                        lab2 + b * N2, rk, ak, n, hr, ha, br, ba, rowbuf);
+    std::memset(hist, 0, HIST_SIZE * sizeof(int32_t));
+    int64_t n = direction_f32<ISA>(d1 + b * N1, d2 + b * N2, n1 ? n1 + 3 * b * N1 : nullptr, P12 + 21 * b, H1, W1,
+                                   H2, W2, tau, sin_eps, lab1 + b * N1, rk, ak, 0, hist);
+    if (n >= 0)
+      n = direction_f32<ISA>(d2 + b * N2, d1 + b * N1, n2 ? n2 + 3 * b * N2 : nullptr, P21 + 21 * b, H2, W2, H1, W1,
+                             tau, sin_eps, lab2 + b * N2, rk, ak, n, hist);
+    if (n < 0 || medians_f32(rk, ak, n, nullptr, nullptr, 0, hist, nullptr, scale + b, angle + b) != 0) return -1;
     count[b] = n;
-    fold_copies(hr, NB_R);
-    fold_copies(ha, NB_A2);
-    if (n == 0) {
-      scale[b] = angle[b] = NAN;
-      continue;
-    }
-    uint32_t lo, hi;
-    middle_pair_u32<bin_ratio_key>(rk, n, hr, NB_R, buf, &lo, &hi);
-    scale[b] = (ratio_of_key(lo) + ratio_of_key(hi)) / 2;
-    middle_pair_u32<bin_angle_key>(ak, n, ha, NB_A2, buf, &lo, &hi);
-    angle[b] = (angle_of_key(lo) + angle_of_key(hi)) / 2;
   }
   return 0;
 }
@@ -909,6 +936,31 @@ RUBIK_EXPORT_SIMD(rubik_pair_criteria_f32, 512)
 RUBIK_EXPORT_SIMD(rubik_pair_criteria_f32, 2)
 #else
 RUBIK_EXPORT(rubik_pair_criteria_f32, float)
+#endif
+
+// One direction of one pair (float32, SIMD kernels only), so that the two directions of a
+// pair can run on two threads: ds / dd / ns / P / lab as for one pair above; rk, ak: room for
+// Hs·Ws + 16 keys each; hist: rubik_hist_size() int32, zeroed here. Returns the number of
+// co-visible pixels (their keys in rk, ak), or -1 without memory.
+#define RUBIK_EXPORT_DIRECTION(NAME, ISA)                                                               \
+  extern "C" int64_t NAME(const float* ds, const float* dd, const float* ns, const double* P, int64_t Hs,  \
+                          int64_t Ws, int64_t Hd, int64_t Wd, double tau, double sin_eps, uint8_t* lab,      \
+                          uint32_t* rk, uint32_t* ak, int32_t* hist) {                                       \
+    std::memset(hist, 0, HIST_SIZE * sizeof(int32_t));                                                   \
+    return direction_f32<ISA>(ds, dd, ns, P, Hs, Ws, Hd, Wd, tau, sin_eps, lab, rk, ak, 0, hist);           \
+  }
+#if RUBIK_AVX2
+RUBIK_EXPORT_DIRECTION(rubik_direction_f32_avx2, 2)
+// The criteria of a pair from its two directions' results (hist, hist2 are consumed).
+extern "C" int rubik_medians_f32(const uint32_t* rk, const uint32_t* ak, int64_t n, const uint32_t* rk2,
+                                 const uint32_t* ak2, int64_t n2, int32_t* hist, const int32_t* hist2,
+                                 double* scale, double* angle) {
+  return medians_f32(rk, ak, n, rk2, ak2, n2, hist, hist2, scale, angle);
+}
+extern "C" int64_t rubik_hist_size() { return HIST_SIZE; }
+#endif
+#if RUBIK_AVX512
+RUBIK_EXPORT_DIRECTION(rubik_direction_f32_avx512, 512)
 #endif
 
 // The kernel behind rubik_pair_criteria_f32: 512 (AVX-512), 2 (AVX2) or 0 (portable C++).
