@@ -621,6 +621,37 @@ def test_native_build_is_cached_and_build_errors_are_reported(native_kernel, mon
         native.load("broken")
 
 
+@pytest.mark.parametrize("march", ["x86-64", "x86-64-v3"])
+def test_native_builds_for_older_cpus(native_kernel, monkeypatch, tmp_path, march):
+    """Built for a baseline x86-64 CPU (no SIMD kernel: the portable one serves float32)
+    or for AVX2 only (x86-64-v3), the library gives the labels and criteria of the torch
+    path, including the split-direction path where it exists."""
+    if native._cpu_signature().split("\n")[0] != "x86_64":
+        pytest.skip("x86-64 builds")
+    monkeypatch.setenv("RUBIK_NATIVE_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(native, "FLAGS", [f"-march={march}" if f == "-march=native" else f for f in native.FLAGS])
+    monkeypatch.setattr(native, "_libs", {})
+    monkeypatch.setattr(native, "_failed", {})
+    monkeypatch.setattr(cv, "_SPLIT_MIN_PIXELS", 0)
+    expected = ["portable"] if march == "x86-64" else ["avx2", "portable"]
+    assert cv.native_float32_kernels() == expected
+    assert native.load("covisibility").rubik_native_isa() == (0 if march == "x86-64" else 2)
+    scenes = [_random_scene(s) for s in (29, 30)]
+    D1, D2, T, N1, N2 = (torch.from_numpy(np.stack(x)).float() for x in zip(*scenes))
+    args = (D1, D2, torch.from_numpy(K), torch.from_numpy(K), T.double(), N1, N2)
+    eager = _backend_run(monkeypatch, "eager", *args)
+    for threads in (1, 4):  # one task per pair; one per direction (B < threads)
+        torch_threads = torch.get_num_threads()
+        try:
+            torch.set_num_threads(threads)
+            nat = _backend_run(monkeypatch, "native", *args)
+        finally:
+            torch.set_num_threads(torch_threads)
+        assert torch.equal(eager.labels1, nat.labels1) and torch.equal(eager.labels2, nat.labels2)
+        torch.testing.assert_close(eager.scale_ratio, nat.scale_ratio, rtol=1e-6, atol=0)
+        torch.testing.assert_close(eager.viewpoint_deg, nat.viewpoint_deg, rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.cuda
 def test_cpu_and_cuda_agree():
     scenes = [_random_scene(s) for s in (11, 12)]
