@@ -331,7 +331,9 @@ def native_float32_kernels() -> list[str]:
     'portable']); `RUBIK_NATIVE_KERNEL` picks one (default: the first). Raises
     native.NativeUnavailable without a native build."""
     lib = _native_lib()
-    return [k for k in _FLOAT32_KERNELS if hasattr(lib, f"rubik_pair_criteria_f32_{k}")]
+    if not hasattr(lib, "_rubik_float32_kernels"):  # a failed symbol lookup is slow: once per library
+        lib._rubik_float32_kernels = [k for k in _FLOAT32_KERNELS if hasattr(lib, f"rubik_pair_criteria_f32_{k}")]
+    return list(lib._rubik_float32_kernels)
 
 
 def _float32_kernel_name() -> str:
@@ -378,7 +380,7 @@ def _native_criteria(inp: _Inputs, P12, P21, n1, n2):
     scale, angle = torch.empty(B, dtype=torch.float64), torch.empty(B, dtype=torch.float64)
     ptr = lambda x: None if x is None else x.data_ptr()
     if (B < torch.get_num_threads() and H1 * W1 + H2 * W2 >= _SPLIT_MIN_PIXELS
-            and hasattr(lib, f"rubik_direction_f32_{kernel}")):
+            and kernel in ("avx512", "avx2")):  # the SIMD kernels export one direction
         _native_directions(lib, kernel, inp, (d1, d2, n1, n2, P12, P21), (lab1, lab2, count, scale, angle))
         return lab1, lab2, count, scale, angle
     fn = getattr(lib, f"rubik_pair_criteria_{'f64' if kernel == 'f64' else 'f32_' + kernel}")
