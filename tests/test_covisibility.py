@@ -628,6 +628,9 @@ def test_native_builds_for_older_cpus(native_kernel, monkeypatch, tmp_path, marc
     path, including the split-direction path where it exists."""
     if native._cpu_signature().split("\n")[0] != "x86_64":
         pytest.skip("x86-64 builds")
+    flags = set(" ".join(l for l in native._cpu_signature().split("\n") if l.startswith("flags")).split())
+    if march == "x86-64-v3" and not {"avx2", "fma", "bmi2", "popcnt"} <= flags:
+        pytest.skip("this CPU cannot run an AVX2 build")
     monkeypatch.setenv("RUBIK_NATIVE_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(native, "FLAGS", [f"-march={march}" if f == "-march=native" else f for f in native.FLAGS])
     monkeypatch.setattr(native, "_libs", {})
