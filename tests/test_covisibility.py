@@ -493,6 +493,30 @@ def test_native_float32_kernels_obtuse_viewpoints(float32_kernel):
     assert crit.viewpoint_deg == pytest.approx(ref[2], rel=2e-6)
 
 
+@pytest.mark.parametrize("w1,h1,w2,h2", [(2, 2, 2, 2), (3, 2, 17, 5), (17, 5, 3, 2), (33, 3, 15, 9)])
+def test_native_float32_kernels_tiny_images(float32_kernel, monkeypatch, w1, h1, w2, h2):
+    """Images narrower than one SIMD block, or one block and a bit: the masked / scalar
+    tails and a destination only two pixels tall or wide."""
+    K1 = np.array([[2.0 * w1, 0, (w1 - 1) / 2], [0, 2.0 * w1, (h1 - 1) / 2], [0, 0, 1]])
+    K2 = np.array([[2.0 * w2, 0, (w2 - 1) / 2], [0, 2.0 * w2, (h2 - 1) / 2], [0, 0, 1]])
+    T = pose_from_centre(np.eye(3), [0.02, 0.0, -0.3])  # backwards: image 1 lands inside image 2
+    n, d = [0.05, -0.1, 1.0], 6.0
+    n2, d2 = plane_in_cam2(n, d, T)
+    D1 = np.asarray(plane_depth(n, d, K1, h1, w1), np.float32)
+    D2 = np.asarray(plane_depth(n2, d2, K2, h2, w2), np.float32)
+    D1[0, 0] = np.nan
+    if min(h2, w2) > 2:  # (in a 2×2 map every sample would use this tap)
+        D2[-1, -1] = -1.0
+    args = (D1, D2, K1, K2, T, np.asarray(plane_normals(n, d, h1, w1), np.float32),
+            np.asarray(plane_normals(n2, d2, h2, w2), np.float32))
+    nat = pair_criteria(*args)
+    eager = _backend_run(monkeypatch, "eager", *args)
+    assert (nat.labels1 == eager.labels1).all() and (nat.labels2 == eager.labels2).all()
+    assert nat.overlap_pct == eager.overlap_pct and nat.overlap_pct > 0
+    assert nat.scale_ratio == pytest.approx(eager.scale_ratio, rel=1e-6)
+    assert nat.viewpoint_deg == pytest.approx(eager.viewpoint_deg, rel=1e-5, abs=1e-6)
+
+
 def test_native_kernel_choice_is_checked(native_kernel, monkeypatch):
     assert cv.native_float32_kernels()[-1] == "portable"
     monkeypatch.setenv("RUBIK_COVIS_BACKEND", "native")
