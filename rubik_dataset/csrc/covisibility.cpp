@@ -285,6 +285,8 @@ int pair_criteria(const T* d1, const T* d2, const T* n1, const T* n2, const doub
 //   transpose per 8 pixels, instead of four 8-lane gathers (several times slower here);
 //   an invalid tap needs one test only (min of the taps > 0): NaN and inf taps make the
 //   sample NaN or inf, which fails the depth test;
+// - each row runs in two stages, projection then sampling and tests, which keeps each
+//   loop's dependency chain short enough for the out-of-order core to overlap blocks;
 // - a block whose pixels all fall outside the destination (or have no depth) skips the
 //   sampling, and a block without co-visible pixels skips the keys;
 // - keys are formed in registers and the co-visible lanes packed to the front with one
