@@ -22,6 +22,7 @@ import platform
 import shutil
 import subprocess
 import threading
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -30,6 +31,7 @@ import torch
 from .caching import atomic_output
 
 SOURCE_DIR = Path(__file__).parent / "csrc"
+NO_SIMD = "-DRUBIK_NO_SIMD"  # the fallback build: sources keep only their portable code
 FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno", "-fno-trapping-math", "-fopenmp-simd"]
 
 
@@ -88,7 +90,14 @@ def _build(name: str, rebuild: bool = False) -> Path:
     with atomic_output(out) as tmp:
         proc = subprocess.run([cxx, *FLAGS, str(src), "-o", str(tmp)], capture_output=True, text=True, timeout=300)
         if proc.returncode != 0:
-            raise NativeUnavailable(f"compiling {src} with {cxx} failed:\n{proc.stderr.strip()[-2000:]}")
+            # a compiler too old for the SIMD intrinsics still builds the portable code
+            retry = subprocess.run([cxx, *FLAGS, NO_SIMD, str(src), "-o", str(tmp)], capture_output=True, text=True,
+                                   timeout=300)
+            if retry.returncode != 0:
+                raise NativeUnavailable(f"compiling {src} with {cxx} failed:\n{proc.stderr.strip()[-2000:]}")
+            errors = [line for line in proc.stderr.splitlines() if "error" in line.lower()] or ["no message"]
+            warnings.warn(f"rubik_dataset.native: {src.name} built without its SIMD kernels ({cxx} failed on "
+                          f"them: {errors[0].strip()[:300]})", RuntimeWarning)
     return out
 
 

@@ -637,6 +637,12 @@ def test_native_build_is_cached_and_build_errors_are_reported(native_kernel, mon
     assert damaged.read_bytes()[:4] == b"\x7fELF"
     src = tmp_path / "src"
     src.mkdir()
+    # a compiler that fails on the SIMD code: the portable build is kept, with a warning
+    (src / "simd.cpp").write_text('#ifndef RUBIK_NO_SIMD\n#error "no such intrinsic"\n#endif\n'
+                                  'extern "C" int simd_built() { return 0; }\n')
+    monkeypatch.setattr(native, "SOURCE_DIR", src)
+    with pytest.warns(RuntimeWarning, match=r"simd\.cpp built without its SIMD kernels .*no such intrinsic"):
+        assert native.load("simd").simd_built() == 0
     (src / "broken.cpp").write_text("int f( {\n")
     monkeypatch.setattr(native, "SOURCE_DIR", src)
     with pytest.raises(native.NativeUnavailable, match=r"compiling .*broken\.cpp .* failed"):

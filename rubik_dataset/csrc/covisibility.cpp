@@ -25,7 +25,8 @@
 #include <limits>
 #include <utility>
 // SIMD kernels for float32, chosen at compile time by what -march=native offers
-#if defined(__AVX2__) && defined(__FMA__) && defined(__BMI2__) && defined(__POPCNT__)
+// (rubik_dataset.native retries with -DRUBIK_NO_SIMD should a compiler fail on them)
+#if !defined(RUBIK_NO_SIMD) && defined(__AVX2__) && defined(__FMA__) && defined(__BMI2__) && defined(__POPCNT__)
 #include <immintrin.h>
 #define RUBIK_AVX2 1
 #else
