@@ -1,6 +1,7 @@
 """Co-visibility maps and criteria (SPEC §2–3) on analytic scenes with closed-form answers."""
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -368,6 +369,17 @@ def native_kernel():
         raise
 
 
+@contextlib.contextmanager
+def torch_threads(n: int):
+    """torch.set_num_threads(n) for the duration of the block."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def _backend_run(monkeypatch, backend, *args):
     monkeypatch.setenv("RUBIK_COVIS_BACKEND", backend)
     return pair_criteria(*args)
@@ -531,14 +543,10 @@ def test_native_threads_do_not_change_results(native_kernel, monkeypatch):
     D1, D2, T, N1, N2 = (torch.from_numpy(np.stack(x)).float() for x in zip(*scenes))
     args = (D1, D2, torch.from_numpy(K), torch.from_numpy(K), T.double(), N1, N2)
     monkeypatch.setenv("RUBIK_COVIS_BACKEND", "native")
-    threads = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
+    with torch_threads(1):
         one = pair_criteria(*args)
-        torch.set_num_threads(3)
+    with torch_threads(3):
         three = pair_criteria(*args)
-    finally:
-        torch.set_num_threads(threads)
     for f in ("labels1", "labels2", "overlap_pct", "scale_ratio", "viewpoint_deg"):
         assert torch.equal(getattr(one, f), getattr(three, f)), f
 
@@ -554,15 +562,11 @@ def test_native_small_batches_split_directions_over_threads(native_kernel, monke
     calls = []
     split = cv._native_directions
     monkeypatch.setattr(cv, "_native_directions", lambda *a: (calls.append(1), split(*a)))
-    threads = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
+    with torch_threads(1):
         whole = pair_criteria(*args)
-        torch.set_num_threads(4)
+    with torch_threads(4):
         halves = pair_criteria(*args)
         single = pair_criteria(*(x[1] for x in args[:2]), K, K, T[1].double(), N1[1], N2[1])
-    finally:
-        torch.set_num_threads(threads)
     simd = cv.native_float32_kernels()[0] != "portable"
     assert len(calls) == (2 if simd else 0)
     for f in ("labels1", "labels2", "overlap_pct", "scale_ratio", "viewpoint_deg"):
@@ -674,12 +678,8 @@ def test_native_builds_for_older_cpus(native_kernel, monkeypatch, tmp_path, marc
     args = (D1, D2, torch.from_numpy(K), torch.from_numpy(K), T.double(), N1, N2)
     eager = _backend_run(monkeypatch, "eager", *args)
     for threads in (1, 4):  # one task per pair; one per direction (B < threads)
-        torch_threads = torch.get_num_threads()
-        try:
-            torch.set_num_threads(threads)
+        with torch_threads(threads):
             nat = _backend_run(monkeypatch, "native", *args)
-        finally:
-            torch.set_num_threads(torch_threads)
         assert torch.equal(eager.labels1, nat.labels1) and torch.equal(eager.labels2, nat.labels2)
         torch.testing.assert_close(eager.scale_ratio, nat.scale_ratio, rtol=1e-6, atol=0)
         torch.testing.assert_close(eager.viewpoint_deg, nat.viewpoint_deg, rtol=1e-5, atol=1e-6)

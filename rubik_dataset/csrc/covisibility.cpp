@@ -23,6 +23,7 @@
 #include <cstdlib>
 #include <cstring>
 #include <limits>
+#include <type_traits>
 #include <utility>
 // SIMD kernels for float32, chosen at compile time by what -march=native offers
 // (rubik_dataset.native retries with -DRUBIK_NO_SIMD should a compiler fail on them)
@@ -327,230 +328,343 @@ double angle_of_key(uint32_t k) {  // degrees: θ = atan(tan θ), or 90° + atan
   return k >> 31 ? 90.0 + a : a;
 }
 
-template <bool NORMALS>
-int64_t direction_avx2(const float* __restrict ds, const float* __restrict dd, const float* __restrict ns,
+// ---- the two vector widths behind one kernel -------------------------------------------
+// V8 (AVX2) and V16 (AVX-512) give the kernel the same small set of operations on float
+// vectors F, int32 vectors I and lane masks M (AVX2: all-ones lanes of a float vector;
+// AVX-512: a mask register); direction_simd below is written once against them.
+struct V8 {
+  using F = __m256;
+  using I = __m256i;
+  using M = __m256;
+  static constexpr int N = 8;
+  static F set1(float x) { return _mm256_set1_ps(x); }
+  static I set1i(int32_t x) { return _mm256_set1_epi32(x); }
+  static F lane() { return _mm256_setr_ps(0, 1, 2, 3, 4, 5, 6, 7); }
+  static I loadi(const int32_t* p) { return _mm256_loadu_si256(reinterpret_cast<const __m256i*>(p)); }
+  static I lanes_below(int64_t k) {  // -1 in the lanes < k
+    return _mm256_cmpgt_epi32(_mm256_set1_epi32(static_cast<int32_t>(std::min<int64_t>(k, N))),
+                              _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+  }
+  static F load(const float* p, int64_t left) {  // lanes at or past `left`: 0
+    return left >= N ? _mm256_loadu_ps(p) : _mm256_maskload_ps(p, lanes_below(left));
+  }
+  static F loadu(const float* p) { return _mm256_loadu_ps(p); }
+  static void storeu(float* p, F x) { _mm256_storeu_ps(p, x); }
+  static void storeu(uint32_t* p, I x) { _mm256_storeu_si256(reinterpret_cast<__m256i*>(p), x); }
+  static I loadu(const uint32_t* p) { return _mm256_loadu_si256(reinterpret_cast<const __m256i*>(p)); }
+  static F add(F a, F b) { return _mm256_add_ps(a, b); }
+  static F sub(F a, F b) { return _mm256_sub_ps(a, b); }
+  static F mul(F a, F b) { return _mm256_mul_ps(a, b); }
+  static F div(F a, F b) { return _mm256_div_ps(a, b); }
+  static F fmadd(F a, F b, F c) { return _mm256_fmadd_ps(a, b, c); }
+  static F fmsub(F a, F b, F c) { return _mm256_fmsub_ps(a, b, c); }
+  static F min(F a, F b) { return _mm256_min_ps(a, b); }
+  static F max(F a, F b) { return _mm256_max_ps(a, b); }
+  static F abs(F a) { return _mm256_and_ps(a, _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff))); }
+  static M gt(F a, F b) { return _mm256_cmp_ps(a, b, _CMP_GT_OQ); }
+  static M ge(F a, F b) { return _mm256_cmp_ps(a, b, _CMP_GE_OQ); }
+  static M lt(F a, F b) { return _mm256_cmp_ps(a, b, _CMP_LT_OQ); }
+  static M le(F a, F b) { return _mm256_cmp_ps(a, b, _CMP_LE_OQ); }
+  static M both(M a, M b) { return _mm256_and_ps(a, b); }
+  static M but_not(M a, M b) { return _mm256_andnot_ps(b, a); }  // a and not b
+  static F select(M m, F yes, F no) { return _mm256_blendv_ps(no, yes, m); }
+  static F zero_unless(M m, F x) { return _mm256_and_ps(m, x); }
+  static uint32_t bits(M m) { return static_cast<uint32_t>(_mm256_movemask_ps(m)); }
+  static M from_bits(uint32_t b) {
+    const __m256i bit = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
+    return _mm256_castsi256_ps(_mm256_cmpeq_epi32(_mm256_and_si256(_mm256_set1_epi32(static_cast<int32_t>(b)), bit), bit));
+  }
+  static I trunc(F x) { return _mm256_cvttps_epi32(x); }
+  static F to_float(I x) { return _mm256_cvtepi32_ps(x); }
+  static I as_int(F x) { return _mm256_castps_si256(x); }
+  static I addi(I a, I b) { return _mm256_add_epi32(a, b); }
+  static I subi(I a, I b) { return _mm256_sub_epi32(a, b); }
+  static I muli(I a, I b) { return _mm256_mullo_epi32(a, b); }
+  static I mini(I a, I b) { return _mm256_min_epi32(a, b); }
+  static I maxi(I a, I b) { return _mm256_max_epi32(a, b); }
+  static I andi(I a, I b) { return _mm256_and_si256(a, b); }
+  static I andnoti(I a, I b) { return _mm256_andnot_si256(b, a); }  // a and not b
+  template <int K> static I srli(I a) { return _mm256_srli_epi32(a, K); }
+  static I sign_of(I a) { return _mm256_srai_epi32(a, 31); }  // -1 where the sign bit is set
+  static I with_sign_unless(M m, I a) {  // a, with its sign bit set in the lanes outside m
+    return _mm256_or_si256(a, _mm256_andnot_si256(_mm256_castps_si256(m), _mm256_set1_epi32(static_cast<int32_t>(0x80000000u))));
+  }
+  // the four bilinear taps of each pixel (offsets off[0:8]): a 4×4 transpose of the
+  // registers [taps of pixel k | taps of pixel k + 4]
+  static void taps(const float* dd, const float* below, const uint32_t* off, F& g00, F& g01, F& g10, F& g11) {
+    auto quad = [&](int k) {
+      return _mm256_insertf128_ps(_mm256_castps128_ps256(taps4(dd, below, off[k])), taps4(dd, below, off[k + 4]), 1);
+    };
+    transpose(quad(0), quad(1), quad(2), quad(3), g00, g01, g10, g11);
+  }
+  static void transpose(F A0, F A1, F A2, F A3, F& g00, F& g01, F& g10, F& g11) {
+    const __m256d t0 = _mm256_castps_pd(_mm256_unpacklo_ps(A0, A1)), t1 = _mm256_castps_pd(_mm256_unpackhi_ps(A0, A1));
+    const __m256d t2 = _mm256_castps_pd(_mm256_unpacklo_ps(A2, A3)), t3 = _mm256_castps_pd(_mm256_unpackhi_ps(A2, A3));
+    g00 = _mm256_castpd_ps(_mm256_unpacklo_pd(t0, t2)), g01 = _mm256_castpd_ps(_mm256_unpackhi_pd(t0, t2));
+    g10 = _mm256_castpd_ps(_mm256_unpacklo_pd(t1, t3)), g11 = _mm256_castpd_ps(_mm256_unpackhi_pd(t1, t3));
+  }
+  // r · n of the pixels' normals (AoS, `left` pixels valid): blends of the three loads,
+  // then one permute per component
+  static F dot_normals(const float* nq, int64_t left, F r0, F r1, F r2) {
+    const int64_t nl = 3 * std::min<int64_t>(left, N);
+    const F n0 = load(nq, nl), n1 = load(nq + 8, nl - 8), n2 = load(nq + 16, nl - 16);
+    const I px = _mm256_setr_epi32(0, 3, 6, 1, 4, 7, 2, 5), py = _mm256_setr_epi32(1, 4, 7, 2, 5, 0, 3, 6),
+            pz = _mm256_setr_epi32(2, 5, 0, 3, 6, 1, 4, 7);
+    const F nx = _mm256_permutevar8x32_ps(_mm256_blend_ps(_mm256_blend_ps(n0, n1, 0x92), n2, 0x24), px);
+    const F ny = _mm256_permutevar8x32_ps(_mm256_blend_ps(_mm256_blend_ps(n0, n1, 0x24), n2, 0x49), py);
+    const F nz = _mm256_permutevar8x32_ps(_mm256_blend_ps(_mm256_blend_ps(n0, n1, 0x49), n2, 0x92), pz);
+    return fmadd(r2, nz, fmadd(r1, ny, mul(r0, nx)));
+  }
+  // the lanes of `bits` packed to the front of dst (8 lanes written): byte k of `sel` is the k-th set lane
+  static void compress_store(uint32_t* dst, uint32_t b, I x) {
+    const uint64_t sel = _pext_u64(0x0706050403020100ull, _pdep_u64(b, 0x0101010101010101ull) * 0xff);
+    const __m256i perm = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(static_cast<long long>(sel)));
+    _mm256_storeu_si256(reinterpret_cast<__m256i*>(dst), _mm256_permutevar8x32_epi32(x, perm));
+  }
+  // the taps (o, o+1) and (o+W, o+W+1) of one pixel: two 8-byte loads into one register
+  static __m128 taps4(const float* dd, const float* below, uint32_t o) {
+    return _mm_loadh_pi(_mm_castpd_ps(_mm_load_sd(reinterpret_cast<const double*>(dd + o))),
+                        reinterpret_cast<const __m64*>(below + o));
+  }
+};
+
+#if RUBIK_AVX512
+struct V16 {
+  using F = __m512;
+  using I = __m512i;
+  using M = __mmask16;
+  static constexpr int N = 16;
+  static F set1(float x) { return _mm512_set1_ps(x); }
+  static I set1i(int32_t x) { return _mm512_set1_epi32(x); }
+  static F lane() { return _mm512_setr_ps(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15); }
+  static I loadi(const int32_t* p) { return _mm512_loadu_si512(p); }
+  static M lanes_below(int64_t k) { return k >= N ? M(0xffff) : (k <= 0 ? M(0) : static_cast<M>((1u << k) - 1)); }
+  static F load(const float* p, int64_t left) { return _mm512_maskz_loadu_ps(lanes_below(left), p); }
+  static F loadu(const float* p) { return _mm512_loadu_ps(p); }
+  static void storeu(float* p, F x) { _mm512_storeu_ps(p, x); }
+  static void storeu(uint32_t* p, I x) { _mm512_storeu_si512(p, x); }
+  static I loadu(const uint32_t* p) { return _mm512_loadu_si512(p); }
+  static F add(F a, F b) { return _mm512_add_ps(a, b); }
+  static F sub(F a, F b) { return _mm512_sub_ps(a, b); }
+  static F mul(F a, F b) { return _mm512_mul_ps(a, b); }
+  static F div(F a, F b) { return _mm512_div_ps(a, b); }
+  static F fmadd(F a, F b, F c) { return _mm512_fmadd_ps(a, b, c); }
+  static F fmsub(F a, F b, F c) { return _mm512_fmsub_ps(a, b, c); }
+  static F min(F a, F b) { return _mm512_min_ps(a, b); }
+  static F max(F a, F b) { return _mm512_max_ps(a, b); }
+  static F abs(F a) { return _mm512_abs_ps(a); }
+  static M gt(F a, F b) { return _mm512_cmp_ps_mask(a, b, _CMP_GT_OQ); }
+  static M ge(F a, F b) { return _mm512_cmp_ps_mask(a, b, _CMP_GE_OQ); }
+  static M lt(F a, F b) { return _mm512_cmp_ps_mask(a, b, _CMP_LT_OQ); }
+  static M le(F a, F b) { return _mm512_cmp_ps_mask(a, b, _CMP_LE_OQ); }
+  static M both(M a, M b) { return a & b; }
+  static M but_not(M a, M b) { return static_cast<M>(a & ~b); }
+  static F select(M m, F yes, F no) { return _mm512_mask_blend_ps(m, no, yes); }
+  static F zero_unless(M m, F x) { return _mm512_maskz_mov_ps(m, x); }
+  static uint32_t bits(M m) { return m; }
+  static M from_bits(uint32_t b) { return static_cast<M>(b); }
+  static I trunc(F x) { return _mm512_cvttps_epi32(x); }
+  static F to_float(I x) { return _mm512_cvtepi32_ps(x); }
+  static I as_int(F x) { return _mm512_castps_si512(x); }
+  static I addi(I a, I b) { return _mm512_add_epi32(a, b); }
+  static I subi(I a, I b) { return _mm512_sub_epi32(a, b); }
+  static I muli(I a, I b) { return _mm512_mullo_epi32(a, b); }
+  static I mini(I a, I b) { return _mm512_min_epi32(a, b); }
+  static I maxi(I a, I b) { return _mm512_max_epi32(a, b); }
+  static I andi(I a, I b) { return _mm512_and_si512(a, b); }
+  static I andnoti(I a, I b) { return _mm512_andnot_si512(b, a); }  // a and not b
+  template <int K> static I srli(I a) { return _mm512_srli_epi32(a, K); }
+  static I sign_of(I a) { return _mm512_srai_epi32(a, 31); }
+  static I with_sign_unless(M m, I a) {
+    return _mm512_mask_or_epi32(a, static_cast<M>(~m), a, _mm512_set1_epi32(static_cast<int32_t>(0x80000000u)));
+  }
+  // the four bilinear taps of each pixel: registers [pixels k, k+4, k+8, k+12] transposed
+  static void taps(const float* dd, const float* below, const uint32_t* off, F& g00, F& g01, F& g10, F& g11) {
+    auto quad = [&](int k) {
+      __m512 z = _mm512_castps128_ps512(V8::taps4(dd, below, off[k]));
+      z = _mm512_insertf32x4(z, V8::taps4(dd, below, off[k + 4]), 1);
+      z = _mm512_insertf32x4(z, V8::taps4(dd, below, off[k + 8]), 2);
+      return _mm512_insertf32x4(z, V8::taps4(dd, below, off[k + 12]), 3);
+    };
+    const F A0 = quad(0), A1 = quad(1), A2 = quad(2), A3 = quad(3);
+    const __m512d t0 = _mm512_castps_pd(_mm512_unpacklo_ps(A0, A1)), t1 = _mm512_castps_pd(_mm512_unpackhi_ps(A0, A1));
+    const __m512d t2 = _mm512_castps_pd(_mm512_unpacklo_ps(A2, A3)), t3 = _mm512_castps_pd(_mm512_unpackhi_ps(A2, A3));
+    g00 = _mm512_castpd_ps(_mm512_unpacklo_pd(t0, t2)), g01 = _mm512_castpd_ps(_mm512_unpackhi_pd(t0, t2));
+    g10 = _mm512_castpd_ps(_mm512_unpacklo_pd(t1, t3)), g11 = _mm512_castpd_ps(_mm512_unpackhi_pd(t1, t3));
+  }
+  // r · n of 16 normals (48 floats in three registers): component c of pixel k is element
+  // 3k + c; a two-source permute takes those below 32, a masked one the rest
+  static F dot_normals(const float* nq, int64_t left, F r0, F r1, F r2) {
+    const int64_t nl = 3 * std::min<int64_t>(left, N);
+    const F n0 = load(nq, nl), n1 = load(nq + 16, nl - 16), n2 = load(nq + 32, nl - 32);
+    const I ix = _mm512_setr_epi32(0, 3, 6, 9, 12, 15, 18, 21, 24, 27, 30, 1, 4, 7, 10, 13);
+    const I iy = _mm512_setr_epi32(1, 4, 7, 10, 13, 16, 19, 22, 25, 28, 31, 2, 5, 8, 11, 14);
+    const I iz = _mm512_setr_epi32(2, 5, 8, 11, 14, 17, 20, 23, 26, 29, 0, 3, 6, 9, 12, 15);
+    const F nx = _mm512_mask_permutexvar_ps(_mm512_permutex2var_ps(n0, ix, n1), 0xf800, ix, n2);
+    const F ny = _mm512_mask_permutexvar_ps(_mm512_permutex2var_ps(n0, iy, n1), 0xf800, iy, n2);
+    const F nz = _mm512_mask_permutexvar_ps(_mm512_permutex2var_ps(n0, iz, n1), 0xfc00, iz, n2);
+    return fmadd(r2, nz, fmadd(r1, ny, mul(r0, nx)));
+  }
+  static void compress_store(uint32_t* dst, uint32_t b, I x) {
+    _mm512_storeu_si512(dst, _mm512_maskz_compress_epi32(static_cast<M>(b), x));
+  }
+};
+#endif
+
+// Label bytes of a block from its lane bits: 1 per inside pixel, +1 if co-visible, 3
+// without depth (covis ⊆ inside ⊆ valid); `left` pixels of the row remain.
+template <int N>
+inline void store_labels(uint8_t* lrow, int64_t left, uint32_t inside, uint32_t covis, uint32_t valid) {
+  constexpr uint64_t ONES = 0x0101010101010101ull;
+  uint64_t lab[2];
+  for (int h = 0; h < N / 8; ++h) {
+    const uint32_t s = 8 * h;
+    lab[h] = _pdep_u64((inside >> s) & 0xff, ONES) + _pdep_u64((covis >> s) & 0xff, ONES) +
+             3 * _pdep_u64((~valid >> s) & 0xff, ONES);
+  }
+  std::memcpy(lrow, lab, left >= N ? N : static_cast<size_t>(left));
+}
+
+// One direction src -> dst of one pair (float32), S lanes at a time. Each row runs in two
+// stages: stage 1 projects each block of S::N pixels, labels the blocks that fall wholly
+// outside the destination (or have no depth) and keeps where the others land; stage 2
+// samples, tests, labels and keys the blocks that have pixels inside. Two stages keep each
+// loop's dependency chain short enough for the out-of-order core to overlap many blocks
+// (the fused loop was bound by its latency). The last W % N pixels of a row run through
+// the same code under a lane mask.
+template <class S, bool NORMALS>
+int64_t direction_simd(const float* __restrict ds, const float* __restrict dd, const float* __restrict ns,
                        const double* pd, int64_t Hs, int64_t Ws, int64_t Hd, int64_t Wd, double tau_,
                        double sin_eps_, uint8_t* __restrict lab, uint32_t* __restrict rk, uint32_t* __restrict ak,
                        int64_t n, int32_t* __restrict hr, int32_t* __restrict ha, int32_t* __restrict br,
                        int32_t* __restrict ba, float* __restrict rowbuf) {
+  using F = typename S::F;
+  using I = typename S::I;
+  using M = typename S::M;
+  constexpr int N = S::N;
   float p[21];
   for (int i = 0; i < 21; ++i) p[i] = static_cast<float>(pd[i]);
-  const float inf_s = std::numeric_limits<float>::infinity();
-  const __m256 a0 = _mm256_set1_ps(p[0]), a3 = _mm256_set1_ps(p[3]), a6 = _mm256_set1_ps(p[6]);
-  const __m256 tx = _mm256_set1_ps(p[9]), ty = _mm256_set1_ps(p[10]), tz = _mm256_set1_ps(p[11]);
-  const __m256 fx = _mm256_set1_ps(p[12]), sk = _mm256_set1_ps(p[13]), cx = _mm256_set1_ps(p[14]);
-  const __m256 fy = _mm256_set1_ps(p[15]), cy = _mm256_set1_ps(p[16]), c = _mm256_set1_ps(p[17]);
-  const __m256 r20 = _mm256_set1_ps(p[18]), r21 = _mm256_set1_ps(p[19]), r22 = _mm256_set1_ps(p[20]);
-  const float tau_s = static_cast<float>(tau_), sin_eps_s = static_cast<float>(sin_eps_);
-  const __m256 tau = _mm256_set1_ps(tau_s), sin_eps = _mm256_set1_ps(sin_eps_s);
+  const F a0 = S::set1(p[0]), a3 = S::set1(p[3]), a6 = S::set1(p[6]);
+  const F tx = S::set1(p[9]), ty = S::set1(p[10]), tz = S::set1(p[11]);
+  const F fx = S::set1(p[12]), sk = S::set1(p[13]), cx = S::set1(p[14]);
+  const F fy = S::set1(p[15]), cy = S::set1(p[16]), c = S::set1(p[17]);
+  const F r20 = S::set1(p[18]), r21 = S::set1(p[19]), r22 = S::set1(p[20]);
+  const F tau = S::set1(static_cast<float>(tau_)), sin_eps = S::set1(static_cast<float>(sin_eps_));
   const float e = static_cast<float>(BORDER_TOL_PX), um = static_cast<float>(Wd - 1), vm = static_cast<float>(Hd - 1);
-  const __m256 lo = _mm256_set1_ps(-e), umax = _mm256_set1_ps(um), vmax = _mm256_set1_ps(vm);
-  const __m256 umax_e = _mm256_set1_ps(um + e), vmax_e = _mm256_set1_ps(vm + e);
-  const __m256 zero = _mm256_setzero_ps(), one = _mm256_set1_ps(1.0f), vinf = _mm256_set1_ps(inf_s);
-  const __m256 absmask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fffffff));
-  const __m256i iu_max = _mm256_set1_epi32(static_cast<int32_t>(Wd - 2)),
-                iv_max = _mm256_set1_epi32(static_cast<int32_t>(Hd - 2)), wd = _mm256_set1_epi32(static_cast<int32_t>(Wd));
-  const __m256 lane = _mm256_setr_ps(0, 1, 2, 3, 4, 5, 6, 7);
-  // AoS -> SoA of 8 normals: two blends of the three loads, then one permute per component
-  const __m256i px = _mm256_setr_epi32(0, 3, 6, 1, 4, 7, 2, 5), py = _mm256_setr_epi32(1, 4, 7, 2, 5, 0, 3, 6),
-                pz = _mm256_setr_epi32(2, 5, 0, 3, 6, 1, 4, 7);
-  const uint64_t ONES = 0x0101010101010101ull;
-  const __m256i sign = _mm256_set1_epi32(static_cast<int32_t>(0x80000000u));
-  const __m256i base_r = _mm256_set1_epi32(ONE_BITS >> SHIFT_R), top_r = _mm256_set1_epi32(NB_R - 1);
-  const __m256i base_a = _mm256_set1_epi32(MIN_A2_BITS >> SHIFT_A2), top_a = _mm256_set1_epi32(HALF_A2 - 1);
-  const __m256i half_a = _mm256_set1_epi32(HALF_A2);
-  const __m256i copy_r = _mm256_setr_epi32(0, NB_R, 2 * NB_R, 3 * NB_R, 0, NB_R, 2 * NB_R, 3 * NB_R);
-  const __m256i copy_a = _mm256_setr_epi32(0, NB_A2, 2 * NB_A2, 3 * NB_A2, 0, NB_A2, 2 * NB_A2, 3 * NB_A2);
-  static_assert(NCOPY == 4, "copy_r / copy_a spell out 4 copies");
-  const int64_t W8 = Ws & ~int64_t(7);
-  auto valid_of = [&](__m256 g) { return _mm256_and_ps(_mm256_cmp_ps(g, zero, _CMP_GT_OQ), _mm256_cmp_ps(g, vinf, _CMP_LT_OQ)); };
-  // the taps (o, o+1) and (o+W, o+W+1) of one pixel: two 8-byte loads into one register
-  const float* dd_below = dd + Wd;
-  auto taps4 = [&](uint32_t o) {
-    return _mm_loadh_pi(_mm_castpd_ps(_mm_load_sd(reinterpret_cast<const double*>(dd + o))),
-                        reinterpret_cast<const __m64*>(dd_below + o));
-  };
-  const __m256i lane_bit = _mm256_setr_epi32(1, 2, 4, 8, 16, 32, 64, 128);
-  // row buffers between the two stages: per pixel tap offset, weights and 1 / z; per block masks
+  const F lo = S::set1(-e), umax = S::set1(um), vmax = S::set1(vm), umax_e = S::set1(um + e), vmax_e = S::set1(vm + e);
+  const F zero = S::set1(0.0f), one = S::set1(1.0f), vinf = S::set1(std::numeric_limits<float>::infinity());
+  const I iu_max = S::set1i(static_cast<int32_t>(Wd - 2)), iv_max = S::set1i(static_cast<int32_t>(Hd - 2));
+  const I wd = S::set1i(static_cast<int32_t>(Wd)), izero = S::set1i(0);
+  const F lane = S::lane();
+  const I base_r = S::set1i(ONE_BITS >> SHIFT_R), top_r = S::set1i(NB_R - 1);
+  const I base_a = S::set1i(MIN_A2_BITS >> SHIFT_A2), top_a = S::set1i(HALF_A2 - 1), half_a = S::set1i(HALF_A2);
+  // histogram copy of each lane (lane % NCOPY), so that neighbouring pixels count in different copies
+  alignas(64) int32_t cr[N], ca[N];
+  for (int k = 0; k < N; ++k) cr[k] = (k % NCOPY) * NB_R, ca[k] = (k % NCOPY) * NB_A2;
+  const I copy_r = S::loadi(cr), copy_a = S::loadi(ca);
+  // row buffers between the two stages: per pixel tap offset, weights and 1 / z; per block lane bits
   uint32_t* off_row = reinterpret_cast<uint32_t*>(rowbuf);
   float* fu_row = rowbuf + (Ws + 16);
   float* fv_row = fu_row + (Ws + 16);
   float* iz_row = fv_row + (Ws + 16);
-  uint8_t* in_row = reinterpret_cast<uint8_t*>(iz_row + (Ws + 16));
-  uint8_t* valid_row = in_row + (Ws / 8 + 1);
+  uint16_t* in_row = reinterpret_cast<uint16_t*>(iz_row + (Ws + 16));
+  uint16_t* valid_row = in_row + (Ws / N + 1);
+  const float* dd_below = dd + Wd;
   warm(dd, Hd * Wd);
   for (int64_t v = 0; v < Hs; ++v) {
     const float dv = static_cast<float>(v);
-    const float bxs = p[1] * dv + p[2], bys = p[4] * dv + p[5], bzs = p[7] * dv + p[8];
-    const __m256 bx = _mm256_set1_ps(bxs), by = _mm256_set1_ps(bys), bz = _mm256_set1_ps(bzs);
+    const F bx = S::set1(p[1] * dv + p[2]), by = S::set1(p[4] * dv + p[5]), bz = S::set1(p[7] * dv + p[8]);
     const float* drow = ds + v * Ws;
     const float* nrow = NORMALS ? ns + 3 * v * Ws : nullptr;
     uint8_t* lrow = lab + v * Ws;
     uint32_t* __restrict rrow = rk + n;  // this row's keys go here, packed
     uint32_t* __restrict krow = ak + n;
     int64_t m = 0;
-    // stage 1: project each block, label those outside, keep where the others land (two
-    // stages keep each loop's dependency chain short, see direction_avx512)
-    for (int64_t u = 0; u < W8; u += 8) {
-      if (NORMALS) {
-        _mm_prefetch(reinterpret_cast<const char*>(nrow + 3 * Ws + 3 * u), _MM_HINT_T0);
-        _mm_prefetch(reinterpret_cast<const char*>(nrow + 3 * Ws + 3 * u + 16), _MM_HINT_T0);
-      }
-      if ((u & 8) == 0) _mm_prefetch(reinterpret_cast<const char*>(drow + Ws + u), _MM_HINT_T0);
-      const __m256 d0 = _mm256_loadu_ps(drow + u);
-      const __m256 valid = valid_of(d0);
-      const __m256 d = _mm256_blendv_ps(one, d0, valid);  // keeps the arithmetic finite
-      const __m256 du = _mm256_add_ps(_mm256_set1_ps(static_cast<float>(u)), lane);
-      const __m256 x = _mm256_fmadd_ps(d, _mm256_fmadd_ps(a0, du, bx), tx);
-      const __m256 y = _mm256_fmadd_ps(d, _mm256_fmadd_ps(a3, du, by), ty);
-      const __m256 z = _mm256_fmadd_ps(d, _mm256_fmadd_ps(a6, du, bz), tz);
-      const __m256 iz = _mm256_div_ps(one, z);
-      const __m256 u2 = _mm256_fmadd_ps(_mm256_fmadd_ps(fx, x, _mm256_mul_ps(sk, y)), iz, cx);
-      const __m256 v2 = _mm256_fmadd_ps(_mm256_mul_ps(fy, y), iz, cy);
-      __m256 inside = _mm256_and_ps(valid, _mm256_cmp_ps(z, zero, _CMP_GT_OQ));
-      inside = _mm256_and_ps(inside, _mm256_and_ps(_mm256_cmp_ps(u2, lo, _CMP_GE_OQ), _mm256_cmp_ps(u2, umax_e, _CMP_LE_OQ)));
-      inside = _mm256_and_ps(inside, _mm256_and_ps(_mm256_cmp_ps(v2, lo, _CMP_GE_OQ), _mm256_cmp_ps(v2, vmax_e, _CMP_LE_OQ)));
-      const uint32_t mi = _mm256_movemask_ps(inside), mv = _mm256_movemask_ps(valid);
-      in_row[u / 8] = static_cast<uint8_t>(mi);
-      valid_row[u / 8] = static_cast<uint8_t>(mv);
-      if (mi == 0) {  // the whole block is outside (or has no depth): nothing to sample
-        const uint64_t lab_base = 3 * _pdep_u64(~mv & 0xffu, ONES);
-        std::memcpy(lrow + u, &lab_base, 8);
+    // stage 1
+    for (int64_t u = 0; u < Ws; u += N) {
+      const int64_t left = Ws - u;
+      if (NORMALS)  // the next row, while this one is computed
+        for (int b = 0; b < 12 * N; b += 64) _mm_prefetch(reinterpret_cast<const char*>(nrow + 3 * (Ws + u)) + b, _MM_HINT_T0);
+      _mm_prefetch(reinterpret_cast<const char*>(drow + Ws + u), _MM_HINT_T0);
+      const F d0 = S::load(drow + u, left);  // lanes past the row: 0 = no depth
+      const M valid = S::both(S::gt(d0, zero), S::lt(d0, vinf));
+      const F d = S::select(valid, d0, one);  // keeps the arithmetic finite
+      const F du = S::add(S::set1(static_cast<float>(u)), lane);
+      const F x = S::fmadd(d, S::fmadd(a0, du, bx), tx);
+      const F y = S::fmadd(d, S::fmadd(a3, du, by), ty);
+      const F z = S::fmadd(d, S::fmadd(a6, du, bz), tz);
+      const F iz = S::div(one, z);
+      const F u2 = S::fmadd(S::fmadd(fx, x, S::mul(sk, y)), iz, cx);
+      const F v2 = S::fmadd(S::mul(fy, y), iz, cy);
+      M inside = S::both(valid, S::gt(z, zero));
+      inside = S::both(inside, S::both(S::ge(u2, lo), S::le(u2, umax_e)));
+      inside = S::both(inside, S::both(S::ge(v2, lo), S::le(v2, vmax_e)));
+      in_row[u / N] = static_cast<uint16_t>(S::bits(inside));
+      valid_row[u / N] = static_cast<uint16_t>(S::bits(valid));
+      if (S::bits(inside) == 0) {  // the whole block is outside (or has no depth): nothing to sample
+        store_labels<N>(lrow + u, left, 0, 0, S::bits(valid));
         continue;
       }
       // bilinear taps, clamped so that a sample on the last row / column stays inside
-      const __m256 uc = _mm256_min_ps(_mm256_max_ps(_mm256_and_ps(inside, u2), zero), umax);
-      const __m256 vc = _mm256_min_ps(_mm256_max_ps(_mm256_and_ps(inside, v2), zero), vmax);
-      const __m256i iu = _mm256_min_epi32(_mm256_cvttps_epi32(uc), iu_max);
-      const __m256i iv = _mm256_min_epi32(_mm256_cvttps_epi32(vc), iv_max);
-      _mm256_storeu_ps(fu_row + u, _mm256_sub_ps(uc, _mm256_cvtepi32_ps(iu)));
-      _mm256_storeu_ps(fv_row + u, _mm256_sub_ps(vc, _mm256_cvtepi32_ps(iv)));
-      _mm256_storeu_ps(iz_row + u, iz);
-      _mm256_storeu_si256(reinterpret_cast<__m256i*>(off_row + u), _mm256_add_epi32(_mm256_mullo_epi32(iv, wd), iu));
+      const F uc = S::min(S::max(S::zero_unless(inside, u2), zero), umax);
+      const F vc = S::min(S::max(S::zero_unless(inside, v2), zero), vmax);
+      const I iu = S::mini(S::trunc(uc), iu_max), iv = S::mini(S::trunc(vc), iv_max);
+      S::storeu(fu_row + u, S::sub(uc, S::to_float(iu)));
+      S::storeu(fv_row + u, S::sub(vc, S::to_float(iv)));
+      S::storeu(iz_row + u, iz);
+      S::storeu(off_row + u, S::addi(S::muli(iv, wd), iu));
     }
-    // stage 2: sample, test, label and key the blocks that have pixels inside
-    for (int64_t u = 0; u < W8; u += 8) {
-      const uint32_t mi = in_row[u / 8];
-      if (mi == 0) continue;
-      const uint32_t mv = valid_row[u / 8];
-      // label bytes: 1 per inside pixel, +1 if co-visible (below), 3 without depth
-      const uint64_t lab_base = _pdep_u64(mi, ONES) + 3 * _pdep_u64(~mv & 0xffu, ONES);
-      const __m256 d0 = _mm256_loadu_ps(drow + u);
-      const __m256 d = _mm256_blendv_ps(one, d0, valid_of(d0));
-      const __m256 du = _mm256_add_ps(_mm256_set1_ps(static_cast<float>(u)), lane);
-      const __m256 x = _mm256_fmadd_ps(d, _mm256_fmadd_ps(a0, du, bx), tx);
-      const __m256 y = _mm256_fmadd_ps(d, _mm256_fmadd_ps(a3, du, by), ty);
-      const __m256 z = _mm256_fmadd_ps(d, _mm256_fmadd_ps(a6, du, bz), tz);
-      const __m256 iz = _mm256_loadu_ps(iz_row + u);
-      const __m256 fu = _mm256_loadu_ps(fu_row + u), fv = _mm256_loadu_ps(fv_row + u);
-      const __m256 inside = _mm256_castsi256_ps(_mm256_cmpeq_epi32(
-          _mm256_and_si256(_mm256_set1_epi32(static_cast<int32_t>(mi)), lane_bit), lane_bit));
-      const uint32_t* off = off_row + u;
-      const __m256 A0 = _mm256_insertf128_ps(_mm256_castps128_ps256(taps4(off[0])), taps4(off[4]), 1);
-      const __m256 A1 = _mm256_insertf128_ps(_mm256_castps128_ps256(taps4(off[1])), taps4(off[5]), 1);
-      const __m256 A2 = _mm256_insertf128_ps(_mm256_castps128_ps256(taps4(off[2])), taps4(off[6]), 1);
-      const __m256 A3 = _mm256_insertf128_ps(_mm256_castps128_ps256(taps4(off[3])), taps4(off[7]), 1);
-      const __m256d t0 = _mm256_castps_pd(_mm256_unpacklo_ps(A0, A1)), t1 = _mm256_castps_pd(_mm256_unpackhi_ps(A0, A1));
-      const __m256d t2 = _mm256_castps_pd(_mm256_unpacklo_ps(A2, A3)), t3 = _mm256_castps_pd(_mm256_unpackhi_ps(A2, A3));
-      const __m256 g00 = _mm256_castpd_ps(_mm256_unpacklo_pd(t0, t2)), g01 = _mm256_castpd_ps(_mm256_unpackhi_pd(t0, t2));
-      const __m256 g10 = _mm256_castpd_ps(_mm256_unpacklo_pd(t1, t3)), g11 = _mm256_castpd_ps(_mm256_unpackhi_pd(t1, t3));
-      // an invalid tap: NaN or inf make the sample NaN or inf, which fails the depth test below;
+    // stage 2
+    for (int64_t u = 0; u < Ws; u += N) {
+      const uint32_t in_bits = in_row[u / N];
+      if (in_bits == 0) continue;
+      const int64_t left = Ws - u;
+      const M inside = S::from_bits(in_bits), valid = S::from_bits(valid_row[u / N]);
+      const F d = S::select(valid, S::load(drow + u, left), one);
+      const F du = S::add(S::set1(static_cast<float>(u)), lane);
+      const F x = S::fmadd(d, S::fmadd(a0, du, bx), tx);
+      const F y = S::fmadd(d, S::fmadd(a3, du, by), ty);
+      const F z = S::fmadd(d, S::fmadd(a6, du, bz), tz);
+      const F iz = S::loadu(iz_row + u), fu = S::loadu(fu_row + u), fv = S::loadu(fv_row + u);
+      F g00, g01, g10, g11;
+      S::taps(dd, dd_below, off_row + u, g00, g01, g10, g11);
+      // an invalid tap: NaN or inf make the sample NaN or inf, which fails the depth test;
       // zero or negative depth is caught here (a NaN in the min chain also yields false)
-      const __m256 taps = _mm256_cmp_ps(_mm256_min_ps(_mm256_min_ps(g00, g01), _mm256_min_ps(g10, g11)), zero, _CMP_GT_OQ);
-      const __m256 wu = _mm256_sub_ps(one, fu), wv = _mm256_sub_ps(one, fv);
-      const __m256 top = _mm256_fmadd_ps(wu, g00, _mm256_mul_ps(fu, g01));
-      const __m256 bot = _mm256_fmadd_ps(wu, g10, _mm256_mul_ps(fu, g11));
-      const __m256 d2s = _mm256_fmadd_ps(wv, top, _mm256_mul_ps(fv, bot));
-      const __m256 d_hat = _mm256_fmsub_ps(_mm256_mul_ps(d2s, _mm256_add_ps(d, c)), iz, c);
-      const __m256 close = _mm256_cmp_ps(_mm256_and_ps(_mm256_sub_ps(d_hat, d), absmask), _mm256_mul_ps(tau, d), _CMP_LE_OQ);
-      __m256 covis = _mm256_and_ps(_mm256_and_ps(inside, taps), close);
-      if (NORMALS) {
-        const float* nq = nrow + 3 * u;
-        const __m256 n0 = _mm256_loadu_ps(nq), n1 = _mm256_loadu_ps(nq + 8), n2 = _mm256_loadu_ps(nq + 16);
-        const __m256 nx = _mm256_permutevar8x32_ps(_mm256_blend_ps(_mm256_blend_ps(n0, n1, 0x92), n2, 0x24), px);
-        const __m256 ny = _mm256_permutevar8x32_ps(_mm256_blend_ps(_mm256_blend_ps(n0, n1, 0x24), n2, 0x49), py);
-        const __m256 nz = _mm256_permutevar8x32_ps(_mm256_blend_ps(_mm256_blend_ps(n0, n1, 0x49), n2, 0x92), pz);
-        const __m256 rn = _mm256_fmadd_ps(r22, nz, _mm256_fmadd_ps(r21, ny, _mm256_mul_ps(r20, nx)));
-        covis = _mm256_andnot_ps(_mm256_cmp_ps(rn, sin_eps, _CMP_GT_OQ), covis);  // a NaN normal does not fail
-      }
-      const uint32_t mc = _mm256_movemask_ps(covis);
-      const uint64_t cov_bytes = _pdep_u64(mc, ONES);
-      const uint64_t labels = lab_base + cov_bytes;
-      std::memcpy(lrow + u, &labels, 8);
-      // pack the co-visible lanes to the front: byte k of `sel` is the k-th co-visible lane
-      const uint64_t sel = _pext_u64(0x0706050403020100ull, cov_bytes * 0xff);
-      const __m256i perm = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(static_cast<long long>(sel)));
-      if (mc != 0) {
-        // criteria keys (see bins_of_keys): r² from the distances to the two centres,
-        // |X1| = |X2 - t| and |X1 - c2| = |X2|; tan²θ or cot²θ of the angle between them
-        const __m256 ex = _mm256_sub_ps(x, tx), ey = _mm256_sub_ps(y, ty), ez = _mm256_sub_ps(z, tz);
-        const __m256 q2 = _mm256_fmadd_ps(z, z, _mm256_fmadd_ps(y, y, _mm256_mul_ps(x, x)));
-        const __m256 q1 = _mm256_fmadd_ps(ez, ez, _mm256_fmadd_ps(ey, ey, _mm256_mul_ps(ex, ex)));
-        const __m256 r2 = _mm256_div_ps(_mm256_max_ps(q1, q2), _mm256_min_ps(q1, q2));
-        const __m256 crx = _mm256_fmsub_ps(y, tz, _mm256_mul_ps(z, ty));
-        const __m256 cry = _mm256_fmsub_ps(z, tx, _mm256_mul_ps(x, tz));
-        const __m256 crz = _mm256_fmsub_ps(x, ty, _mm256_mul_ps(y, tx));
-        const __m256 cr2 = _mm256_fmadd_ps(crz, crz, _mm256_fmadd_ps(cry, cry, _mm256_mul_ps(crx, crx)));
-        const __m256 dot = _mm256_fmadd_ps(z, ez, _mm256_fmadd_ps(y, ey, _mm256_mul_ps(x, ex)));
-        const __m256 dot2 = _mm256_mul_ps(dot, dot);
-        const __m256 acute = _mm256_cmp_ps(dot, zero, _CMP_GE_OQ);
-        const __m256 ta = _mm256_div_ps(_mm256_blendv_ps(dot2, cr2, acute), _mm256_blendv_ps(cr2, dot2, acute));
-        const __m256i kr = _mm256_castps_si256(r2);
-        const __m256i ka = _mm256_or_si256(_mm256_castps_si256(ta), _mm256_andnot_si256(_mm256_castps_si256(acute), sign));
-        // histogram bins (copy = lane % NCOPY, so that neighbouring pixels count in different copies)
-        const __m256i bin_r = _mm256_add_epi32(copy_r, _mm256_min_epi32(_mm256_max_epi32(
-            _mm256_sub_epi32(_mm256_srli_epi32(kr, SHIFT_R), base_r), _mm256_setzero_si256()), top_r));
-        const __m256i bin_a = _mm256_add_epi32(_mm256_add_epi32(copy_a, _mm256_and_si256(_mm256_srai_epi32(ka, 31), half_a)),
-            _mm256_min_epi32(_mm256_max_epi32(_mm256_sub_epi32(_mm256_srli_epi32(_mm256_andnot_si256(sign, ka), SHIFT_A2), base_a),
-                                              _mm256_setzero_si256()), top_a));
-        _mm256_storeu_si256(reinterpret_cast<__m256i*>(rrow + m), _mm256_permutevar8x32_epi32(kr, perm));
-        _mm256_storeu_si256(reinterpret_cast<__m256i*>(krow + m), _mm256_permutevar8x32_epi32(ka, perm));
-        _mm256_storeu_si256(reinterpret_cast<__m256i*>(br + m), _mm256_permutevar8x32_epi32(bin_r, perm));
-        _mm256_storeu_si256(reinterpret_cast<__m256i*>(ba + m), _mm256_permutevar8x32_epi32(bin_a, perm));
-        m += _mm_popcnt_u32(mc);
-      }
-    }
-    for (int64_t u = W8; u < Ws; ++u) {  // the last Ws % 8 pixels, one at a time, the same tests
-      const float d0 = drow[u];
-      const bool valid = (d0 > 0) & (d0 < inf_s);
-      const float d = valid ? d0 : 1.0f, du = static_cast<float>(u);
-      const float x = d * (p[0] * du + bxs) + p[9], y = d * (p[3] * du + bys) + p[10], z = d * (p[6] * du + bzs) + p[11];
-      const float iz = 1.0f / z;
-      const float u2 = (p[12] * x + p[13] * y) * iz + p[14], v2 = p[15] * y * iz + p[16];
-      const bool inside = valid & (z > 0) & (u2 >= -e) & (u2 <= um + e) & (v2 >= -e) & (v2 <= vm + e);
-      float uc = inside ? u2 : 0.0f, vc = inside ? v2 : 0.0f;
-      uc = uc < 0 ? 0.0f : (uc > um ? um : uc);
-      vc = vc < 0 ? 0.0f : (vc > vm ? vm : vc);
-      const int32_t iu = std::min(static_cast<int32_t>(uc), static_cast<int32_t>(Wd - 2));
-      const int32_t iv = std::min(static_cast<int32_t>(vc), static_cast<int32_t>(Hd - 2));
-      const float fu = uc - static_cast<float>(iu), fv = vc - static_cast<float>(iv);
-      const float* g = dd + (static_cast<int64_t>(iv) * Wd + iu);
-      const float g00 = g[0], g01 = g[1], g10 = g[Wd], g11 = g[Wd + 1];
-      const bool taps = (g00 > 0) & (g00 < inf_s) & (g01 > 0) & (g01 < inf_s) & (g10 > 0) & (g10 < inf_s) &
-                        (g11 > 0) & (g11 < inf_s);
-      const float d2s = (1 - fv) * ((1 - fu) * g00 + fu * g01) + fv * ((1 - fu) * g10 + fu * g11);
-      const float d_hat = d2s * (d + p[17]) * iz - p[17];
-      bool covis = inside & taps & (std::fabs(d_hat - d) <= tau_s * d);
-      if (NORMALS) {
-        const float rn = p[18] * nrow[3 * u] + p[19] * nrow[3 * u + 1] + p[20] * nrow[3 * u + 2];
-        covis = covis & !(rn > sin_eps_s);
-      }
-      lrow[u] = !valid ? INVALID : (!inside ? OUTSIDE : (covis ? COVISIBLE : OCCLUDED));
-      if (covis) {
-        const float tx_ = p[9], ty_ = p[10], tz_ = p[11];
-        const float ex = x - tx_, ey = y - ty_, ez = z - tz_;
-        const float q2 = x * x + y * y + z * z, q1 = ex * ex + ey * ey + ez * ez;
-        const float crx = y * tz_ - z * ty_, cry = z * tx_ - x * tz_, crz = x * ty_ - y * tx_;
-        const float cr2 = crx * crx + cry * cry + crz * crz, dot = x * ex + y * ey + z * ez, dot2 = dot * dot;
-        const bool acute = dot >= 0;
-        const uint32_t kr = bits_of(std::max(q1, q2) / std::min(q1, q2));
-        const uint32_t ka = bits_of(acute ? cr2 / dot2 : dot2 / cr2) | (acute ? 0u : 0x80000000u);
-        rrow[m] = kr;
-        krow[m] = ka;
-        br[m] = static_cast<int>(u % NCOPY) * NB_R + bin_ratio_key(kr);
-        ba[m] = static_cast<int>(u % NCOPY) * NB_A2 + bin_angle_key(ka);
-        ++m;
-      }
+      const M taps = S::both(inside, S::gt(S::min(S::min(g00, g01), S::min(g10, g11)), zero));
+      const F wu = S::sub(one, fu), wv = S::sub(one, fv);
+      const F top = S::fmadd(wu, g00, S::mul(fu, g01));
+      const F bot = S::fmadd(wu, g10, S::mul(fu, g11));
+      const F d2s = S::fmadd(wv, top, S::mul(fv, bot));
+      const F d_hat = S::fmsub(S::mul(d2s, S::add(d, c)), iz, c);
+      M covis = S::both(taps, S::le(S::abs(S::sub(d_hat, d)), S::mul(tau, d)));
+      if (NORMALS)  // a NaN normal does not fail the test
+        covis = S::but_not(covis, S::gt(S::dot_normals(nrow + 3 * u, left, r20, r21, r22), sin_eps));
+      const uint32_t cov_bits = S::bits(covis);
+      store_labels<N>(lrow + u, left, in_bits, cov_bits, S::bits(valid));
+      if (cov_bits == 0) continue;
+      // criteria keys: r² from the distances to the two centres, |X1| = |X2 - t| and
+      // |X1 - c2| = |X2|; tan²θ (cot²θ beyond 90°) of the angle between them
+      const F ex = S::sub(x, tx), ey = S::sub(y, ty), ez = S::sub(z, tz);
+      const F q2 = S::fmadd(z, z, S::fmadd(y, y, S::mul(x, x)));
+      const F q1 = S::fmadd(ez, ez, S::fmadd(ey, ey, S::mul(ex, ex)));
+      const F r2 = S::div(S::max(q1, q2), S::min(q1, q2));
+      const F crx = S::fmsub(y, tz, S::mul(z, ty)), cry = S::fmsub(z, tx, S::mul(x, tz)), crz = S::fmsub(x, ty, S::mul(y, tx));
+      const F cr2 = S::fmadd(crz, crz, S::fmadd(cry, cry, S::mul(crx, crx)));
+      const F dot = S::fmadd(z, ez, S::fmadd(y, ey, S::mul(x, ex)));
+      const F dot2 = S::mul(dot, dot);
+      const M acute = S::ge(dot, zero);
+      const I kr = S::as_int(r2);
+      const I ka = S::with_sign_unless(acute, S::as_int(S::div(S::select(acute, cr2, dot2), S::select(acute, dot2, cr2))));
+      // histogram bins, as bin_ratio_key / bin_angle_key, plus the lane's copy
+      const I bin_r = S::addi(copy_r, S::mini(S::maxi(S::subi(S::template srli<SHIFT_R>(kr), base_r), izero), top_r));
+      const I mag_a = S::template srli<SHIFT_A2>(S::andnoti(ka, S::set1i(static_cast<int32_t>(0x80000000u))));
+      const I bin_a = S::addi(S::addi(copy_a, S::andi(S::sign_of(ka), half_a)),
+                              S::mini(S::maxi(S::subi(mag_a, base_a), izero), top_a));
+      S::compress_store(rrow + m, cov_bits, kr);
+      S::compress_store(krow + m, cov_bits, ka);
+      S::compress_store(reinterpret_cast<uint32_t*>(br + m), cov_bits, bin_r);
+      S::compress_store(reinterpret_cast<uint32_t*>(ba + m), cov_bits, bin_a);
+      m += _mm_popcnt_u32(cov_bits);
     }
     for (int64_t i = 0; i < m; ++i) {
       ++hr[br[i]];
@@ -617,223 +731,12 @@ void middle_pair_u32(const uint32_t* keys, int64_t n, const uint32_t* keys2, int
 }
 
 #if RUBIK_AVX512
-// ======================================================================================
-// float32 on AVX-512 (F, BW, VL, DQ): the AVX2 kernel's algorithm, 16 pixels at a time,
-// with the tests in mask registers, labels written from masks, co-visible keys packed
-// with compress, and the last W % 16 pixels of a row done by the same code under a mask.
-template <bool NORMALS>
-int64_t direction_avx512(const float* __restrict ds, const float* __restrict dd, const float* __restrict ns,
-                         const double* pd, int64_t Hs, int64_t Ws, int64_t Hd, int64_t Wd, double tau_,
-                         double sin_eps_, uint8_t* __restrict lab, uint32_t* __restrict rk,
-                         uint32_t* __restrict ak, int64_t n, int32_t* __restrict hr, int32_t* __restrict ha,
-                         int32_t* __restrict br, int32_t* __restrict ba, float* __restrict rowbuf) {
-  float p[21];
-  for (int i = 0; i < 21; ++i) p[i] = static_cast<float>(pd[i]);
-  const __m512 a0 = _mm512_set1_ps(p[0]), a3 = _mm512_set1_ps(p[3]), a6 = _mm512_set1_ps(p[6]);
-  const __m512 tx = _mm512_set1_ps(p[9]), ty = _mm512_set1_ps(p[10]), tz = _mm512_set1_ps(p[11]);
-  const __m512 fx = _mm512_set1_ps(p[12]), sk = _mm512_set1_ps(p[13]), cx = _mm512_set1_ps(p[14]);
-  const __m512 fy = _mm512_set1_ps(p[15]), cy = _mm512_set1_ps(p[16]), c = _mm512_set1_ps(p[17]);
-  const __m512 r20 = _mm512_set1_ps(p[18]), r21 = _mm512_set1_ps(p[19]), r22 = _mm512_set1_ps(p[20]);
-  const __m512 tau = _mm512_set1_ps(static_cast<float>(tau_)), sin_eps = _mm512_set1_ps(static_cast<float>(sin_eps_));
-  const float e = static_cast<float>(BORDER_TOL_PX), um = static_cast<float>(Wd - 1), vm = static_cast<float>(Hd - 1);
-  const __m512 lo = _mm512_set1_ps(-e), umax = _mm512_set1_ps(um), vmax = _mm512_set1_ps(vm);
-  const __m512 umax_e = _mm512_set1_ps(um + e), vmax_e = _mm512_set1_ps(vm + e);
-  const __m512 zero = _mm512_setzero_ps(), one = _mm512_set1_ps(1.0f);
-  const __m512 vinf = _mm512_set1_ps(std::numeric_limits<float>::infinity());
-  const __m512i iu_max = _mm512_set1_epi32(static_cast<int32_t>(Wd - 2)),
-                iv_max = _mm512_set1_epi32(static_cast<int32_t>(Hd - 2)), wd = _mm512_set1_epi32(static_cast<int32_t>(Wd));
-  const __m512 lane = _mm512_setr_ps(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
-  // AoS -> SoA of 16 normals (48 floats in three registers): component c of pixel k is
-  // element 3k + c; a two-source permute takes those below 32, a masked one the rest
-  alignas(64) int32_t nidx[3][16];
-  uint16_t nhigh[3] = {0, 0, 0};
-  for (int cc = 0; cc < 3; ++cc)
-    for (int k = 0; k < 16; ++k) {
-      const int j = 3 * k + cc;
-      nidx[cc][k] = j < 32 ? j : j - 32;
-      if (j >= 32) nhigh[cc] |= static_cast<uint16_t>(1u << k);
-    }
-  const __m512i nx_i = _mm512_load_si512(nidx[0]), ny_i = _mm512_load_si512(nidx[1]), nz_i = _mm512_load_si512(nidx[2]);
-  const __m512i sign = _mm512_set1_epi32(static_cast<int32_t>(0x80000000u));
-  const __m512i base_r = _mm512_set1_epi32(ONE_BITS >> SHIFT_R), top_r = _mm512_set1_epi32(NB_R - 1);
-  const __m512i base_a = _mm512_set1_epi32(MIN_A2_BITS >> SHIFT_A2), top_a = _mm512_set1_epi32(HALF_A2 - 1);
-  const __m512i half_a = _mm512_set1_epi32(HALF_A2), izero = _mm512_setzero_si512();
-  static_assert(NCOPY == 4, "copy_r / copy_a spell out 4 copies");
-  const __m512i copy_r = _mm512_setr_epi32(0, NB_R, 2 * NB_R, 3 * NB_R, 0, NB_R, 2 * NB_R, 3 * NB_R, 0, NB_R,
-                                           2 * NB_R, 3 * NB_R, 0, NB_R, 2 * NB_R, 3 * NB_R);
-  const __m512i copy_a = _mm512_setr_epi32(0, NB_A2, 2 * NB_A2, 3 * NB_A2, 0, NB_A2, 2 * NB_A2, 3 * NB_A2, 0, NB_A2,
-                                           2 * NB_A2, 3 * NB_A2, 0, NB_A2, 2 * NB_A2, 3 * NB_A2);
-  const __m128i ones8 = _mm_set1_epi8(1), threes8 = _mm_set1_epi8(3);
-  // the taps (o, o+1) and (o+W, o+W+1) of one pixel: two 8-byte loads into one register
-  const float* dd_below = dd + Wd;
-  auto taps4 = [&](uint32_t o) {
-    return _mm_loadh_pi(_mm_castpd_ps(_mm_load_sd(reinterpret_cast<const double*>(dd + o))),
-                        reinterpret_cast<const __m64*>(dd_below + o));
-  };
-  auto quad4 = [&](const uint32_t* o) {  // pixels o[0], o[4], o[8], o[12] in the four 128-bit blocks
-    __m512 z = _mm512_castps128_ps512(taps4(o[0]));
-    z = _mm512_insertf32x4(z, taps4(o[4]), 1);
-    z = _mm512_insertf32x4(z, taps4(o[8]), 2);
-    return _mm512_insertf32x4(z, taps4(o[12]), 3);
-  };
-  // row buffers between the two stages: per pixel tap offset, weights and 1 / z; per block masks
-  uint32_t* off_row = reinterpret_cast<uint32_t*>(rowbuf);
-  float* fu_row = rowbuf + (Ws + 16);
-  float* fv_row = fu_row + (Ws + 16);
-  float* iz_row = fv_row + (Ws + 16);
-  __mmask16* in_row = reinterpret_cast<__mmask16*>(iz_row + (Ws + 16));
-  __mmask16* valid_row = in_row + (Ws / 16 + 1);
-  warm(dd, Hd * Wd);
-  for (int64_t v = 0; v < Hs; ++v) {
-    const float dv = static_cast<float>(v);
-    const __m512 bx = _mm512_set1_ps(p[1] * dv + p[2]), by = _mm512_set1_ps(p[4] * dv + p[5]),
-                 bz = _mm512_set1_ps(p[7] * dv + p[8]);
-    const float* drow = ds + v * Ws;
-    const float* nrow = NORMALS ? ns + 3 * v * Ws : nullptr;
-    uint8_t* lrow = lab + v * Ws;
-    uint32_t* __restrict rrow = rk + n;  // this row's keys go here, packed
-    uint32_t* __restrict krow = ak + n;
-    int64_t m = 0;
-    // stage 1: project each block, label those outside, keep where the others land; the
-    // two stages keep each loop's dependency chain short enough for the out-of-order
-    // window to overlap many blocks (the fused loop was bound by its latency)
-    for (int64_t u = 0; u < Ws; u += 16) {
-      const int64_t left = Ws - u;
-      const __mmask16 lanes = left >= 16 ? __mmask16(0xffff) : static_cast<__mmask16>((1u << left) - 1);
-      if (NORMALS) {  // the next row, while this one is computed
-        _mm_prefetch(reinterpret_cast<const char*>(nrow + 3 * Ws + 3 * u), _MM_HINT_T0);
-        _mm_prefetch(reinterpret_cast<const char*>(nrow + 3 * Ws + 3 * u + 16), _MM_HINT_T0);
-        _mm_prefetch(reinterpret_cast<const char*>(nrow + 3 * Ws + 3 * u + 32), _MM_HINT_T0);
-      }
-      _mm_prefetch(reinterpret_cast<const char*>(drow + Ws + u), _MM_HINT_T0);
-      const __m512 d0 = _mm512_maskz_loadu_ps(lanes, drow + u);  // lanes past the row: 0 = no depth
-      const __mmask16 valid = _mm512_mask_cmp_ps_mask(_mm512_cmp_ps_mask(d0, zero, _CMP_GT_OQ), d0, vinf, _CMP_LT_OQ);
-      const __m512 d = _mm512_mask_blend_ps(valid, one, d0);  // keeps the arithmetic finite
-      const __m512 du = _mm512_add_ps(_mm512_set1_ps(static_cast<float>(u)), lane);
-      const __m512 x = _mm512_fmadd_ps(d, _mm512_fmadd_ps(a0, du, bx), tx);
-      const __m512 y = _mm512_fmadd_ps(d, _mm512_fmadd_ps(a3, du, by), ty);
-      const __m512 z = _mm512_fmadd_ps(d, _mm512_fmadd_ps(a6, du, bz), tz);
-      const __m512 iz = _mm512_div_ps(one, z);
-      const __m512 u2 = _mm512_fmadd_ps(_mm512_fmadd_ps(fx, x, _mm512_mul_ps(sk, y)), iz, cx);
-      const __m512 v2 = _mm512_fmadd_ps(_mm512_mul_ps(fy, y), iz, cy);
-      __mmask16 inside = _mm512_mask_cmp_ps_mask(valid, z, zero, _CMP_GT_OQ);
-      inside = _mm512_mask_cmp_ps_mask(inside, u2, lo, _CMP_GE_OQ);
-      inside = _mm512_mask_cmp_ps_mask(inside, u2, umax_e, _CMP_LE_OQ);
-      inside = _mm512_mask_cmp_ps_mask(inside, v2, lo, _CMP_GE_OQ);
-      inside = _mm512_mask_cmp_ps_mask(inside, v2, vmax_e, _CMP_LE_OQ);
-      // label bytes: 1 per inside pixel, +1 if co-visible (below), 3 without depth
-      const __m128i lab_base = _mm_add_epi8(_mm_maskz_mov_epi8(inside, ones8), _mm_maskz_mov_epi8(~valid, threes8));
-      in_row[u / 16] = inside;
-      valid_row[u / 16] = valid;
-      if (inside == 0) {  // the whole block is outside (or has no depth): nothing to sample
-        _mm_mask_storeu_epi8(lrow + u, lanes, lab_base);
-        continue;
-      }
-      // bilinear taps, clamped so that a sample on the last row / column stays inside
-      const __m512 uc = _mm512_min_ps(_mm512_max_ps(_mm512_maskz_mov_ps(inside, u2), zero), umax);
-      const __m512 vc = _mm512_min_ps(_mm512_max_ps(_mm512_maskz_mov_ps(inside, v2), zero), vmax);
-      const __m512i iu = _mm512_min_epi32(_mm512_cvttps_epi32(uc), iu_max);
-      const __m512i iv = _mm512_min_epi32(_mm512_cvttps_epi32(vc), iv_max);
-      _mm512_storeu_ps(fu_row + u, _mm512_sub_ps(uc, _mm512_cvtepi32_ps(iu)));
-      _mm512_storeu_ps(fv_row + u, _mm512_sub_ps(vc, _mm512_cvtepi32_ps(iv)));
-      _mm512_storeu_ps(iz_row + u, iz);
-      _mm512_storeu_si512(off_row + u, _mm512_add_epi32(_mm512_mullo_epi32(iv, wd), iu));
-    }
-    // stage 2: sample, test, label and key the blocks that have pixels inside
-    for (int64_t u = 0; u < Ws; u += 16) {
-      const __mmask16 inside = in_row[u / 16];
-      if (inside == 0) continue;
-      const __mmask16 valid = valid_row[u / 16];
-      const int64_t left = Ws - u;
-      const __mmask16 lanes = left >= 16 ? __mmask16(0xffff) : static_cast<__mmask16>((1u << left) - 1);
-      const __m512 d = _mm512_mask_blend_ps(valid, one, _mm512_maskz_loadu_ps(lanes, drow + u));
-      const __m512 du = _mm512_add_ps(_mm512_set1_ps(static_cast<float>(u)), lane);
-      const __m512 x = _mm512_fmadd_ps(d, _mm512_fmadd_ps(a0, du, bx), tx);
-      const __m512 y = _mm512_fmadd_ps(d, _mm512_fmadd_ps(a3, du, by), ty);
-      const __m512 z = _mm512_fmadd_ps(d, _mm512_fmadd_ps(a6, du, bz), tz);
-      const __m512 iz = _mm512_loadu_ps(iz_row + u);
-      const __m512 fu = _mm512_loadu_ps(fu_row + u), fv = _mm512_loadu_ps(fv_row + u);
-      const uint32_t* off = off_row + u;
-      const __m128i lab_base = _mm_add_epi8(_mm_maskz_mov_epi8(inside, ones8), _mm_maskz_mov_epi8(~valid, threes8));
-      const __m512 A0 = quad4(off), A1 = quad4(off + 1), A2 = quad4(off + 2), A3 = quad4(off + 3);
-      const __m512d t0 = _mm512_castps_pd(_mm512_unpacklo_ps(A0, A1)), t1 = _mm512_castps_pd(_mm512_unpackhi_ps(A0, A1));
-      const __m512d t2 = _mm512_castps_pd(_mm512_unpacklo_ps(A2, A3)), t3 = _mm512_castps_pd(_mm512_unpackhi_ps(A2, A3));
-      const __m512 g00 = _mm512_castpd_ps(_mm512_unpacklo_pd(t0, t2)), g01 = _mm512_castpd_ps(_mm512_unpackhi_pd(t0, t2));
-      const __m512 g10 = _mm512_castpd_ps(_mm512_unpacklo_pd(t1, t3)), g11 = _mm512_castpd_ps(_mm512_unpackhi_pd(t1, t3));
-      // an invalid tap: NaN or inf make the sample NaN or inf, which fails the depth test below;
-      // zero or negative depth is caught here (a NaN in the min chain also yields false)
-      const __mmask16 taps = _mm512_mask_cmp_ps_mask(
-          inside, _mm512_min_ps(_mm512_min_ps(g00, g01), _mm512_min_ps(g10, g11)), zero, _CMP_GT_OQ);
-      const __m512 wu = _mm512_sub_ps(one, fu), wv = _mm512_sub_ps(one, fv);
-      const __m512 top = _mm512_fmadd_ps(wu, g00, _mm512_mul_ps(fu, g01));
-      const __m512 bot = _mm512_fmadd_ps(wu, g10, _mm512_mul_ps(fu, g11));
-      const __m512 d2s = _mm512_fmadd_ps(wv, top, _mm512_mul_ps(fv, bot));
-      const __m512 d_hat = _mm512_fmsub_ps(_mm512_mul_ps(d2s, _mm512_add_ps(d, c)), iz, c);
-      __mmask16 covis = _mm512_mask_cmp_ps_mask(taps, _mm512_abs_ps(_mm512_sub_ps(d_hat, d)), _mm512_mul_ps(tau, d), _CMP_LE_OQ);
-      if (NORMALS) {
-        const float* nq = nrow + 3 * u;
-        const int64_t nl = 3 * std::min<int64_t>(left, 16);  // floats of this block
-        const __m512 n0 = _mm512_maskz_loadu_ps(nl >= 16 ? 0xffff : static_cast<__mmask16>((1u << nl) - 1), nq);
-        const __m512 n1 = _mm512_maskz_loadu_ps(nl >= 32 ? 0xffff : (nl <= 16 ? 0 : static_cast<__mmask16>((1u << (nl - 16)) - 1)), nq + 16);
-        const __m512 n2 = _mm512_maskz_loadu_ps(nl >= 48 ? 0xffff : (nl <= 32 ? 0 : static_cast<__mmask16>((1u << (nl - 32)) - 1)), nq + 32);
-        const __m512 nx = _mm512_mask_permutexvar_ps(_mm512_permutex2var_ps(n0, nx_i, n1), nhigh[0], nx_i, n2);
-        const __m512 ny = _mm512_mask_permutexvar_ps(_mm512_permutex2var_ps(n0, ny_i, n1), nhigh[1], ny_i, n2);
-        const __m512 nz = _mm512_mask_permutexvar_ps(_mm512_permutex2var_ps(n0, nz_i, n1), nhigh[2], nz_i, n2);
-        const __m512 rn = _mm512_fmadd_ps(r22, nz, _mm512_fmadd_ps(r21, ny, _mm512_mul_ps(r20, nx)));
-        covis &= static_cast<__mmask16>(~_mm512_cmp_ps_mask(rn, sin_eps, _CMP_GT_OQ));  // a NaN normal does not fail
-      }
-      _mm_mask_storeu_epi8(lrow + u, lanes, _mm_add_epi8(lab_base, _mm_maskz_mov_epi8(covis, ones8)));
-      if (covis != 0) {
-        // criteria keys: r² from the distances to the two centres, |X1| = |X2 - t| and
-        // |X1 - c2| = |X2|; tan²θ (cot²θ beyond 90°) of the angle between them
-        const __m512 ex = _mm512_sub_ps(x, tx), ey = _mm512_sub_ps(y, ty), ez = _mm512_sub_ps(z, tz);
-        const __m512 q2 = _mm512_fmadd_ps(z, z, _mm512_fmadd_ps(y, y, _mm512_mul_ps(x, x)));
-        const __m512 q1 = _mm512_fmadd_ps(ez, ez, _mm512_fmadd_ps(ey, ey, _mm512_mul_ps(ex, ex)));
-        const __m512 r2 = _mm512_div_ps(_mm512_max_ps(q1, q2), _mm512_min_ps(q1, q2));
-        const __m512 crx = _mm512_fmsub_ps(y, tz, _mm512_mul_ps(z, ty));
-        const __m512 cry = _mm512_fmsub_ps(z, tx, _mm512_mul_ps(x, tz));
-        const __m512 crz = _mm512_fmsub_ps(x, ty, _mm512_mul_ps(y, tx));
-        const __m512 cr2 = _mm512_fmadd_ps(crz, crz, _mm512_fmadd_ps(cry, cry, _mm512_mul_ps(crx, crx)));
-        const __m512 dot = _mm512_fmadd_ps(z, ez, _mm512_fmadd_ps(y, ey, _mm512_mul_ps(x, ex)));
-        const __m512 dot2 = _mm512_mul_ps(dot, dot);
-        const __mmask16 acute = _mm512_cmp_ps_mask(dot, zero, _CMP_GE_OQ);
-        const __m512 ta = _mm512_div_ps(_mm512_mask_blend_ps(acute, dot2, cr2), _mm512_mask_blend_ps(acute, cr2, dot2));
-        const __m512i kr = _mm512_castps_si512(r2);
-        const __m512i ka = _mm512_mask_or_epi32(_mm512_castps_si512(ta), static_cast<__mmask16>(~acute), _mm512_castps_si512(ta), sign);
-        // histogram bins (copy = lane % NCOPY, so that neighbouring pixels count in different copies)
-        const __m512i bin_r = _mm512_add_epi32(copy_r, _mm512_min_epi32(_mm512_max_epi32(
-            _mm512_sub_epi32(_mm512_srli_epi32(kr, SHIFT_R), base_r), izero), top_r));
-        const __m512i bin_a = _mm512_add_epi32(_mm512_add_epi32(copy_a, _mm512_and_si512(_mm512_srai_epi32(ka, 31), half_a)),
-            _mm512_min_epi32(_mm512_max_epi32(_mm512_sub_epi32(_mm512_srli_epi32(_mm512_andnot_si512(sign, ka), SHIFT_A2), base_a),
-                                              izero), top_a));
-        _mm512_storeu_si512(rrow + m, _mm512_maskz_compress_epi32(covis, kr));
-        _mm512_storeu_si512(krow + m, _mm512_maskz_compress_epi32(covis, ka));
-        _mm512_storeu_si512(br + m, _mm512_maskz_compress_epi32(covis, bin_r));
-        _mm512_storeu_si512(ba + m, _mm512_maskz_compress_epi32(covis, bin_a));
-        m += _mm_popcnt_u32(covis);
-      }
-    }
-    for (int64_t i = 0; i < m; ++i) {
-      ++hr[br[i]];
-      ++ha[ba[i]];
-    }
-    n += m;
-  }
-  return n;
-}
-#endif  // RUBIK_AVX512
-
-template <int ISA, bool NORMALS>
-int64_t direction_simd(const float* ds, const float* dd, const float* ns, const double* p, int64_t Hs, int64_t Ws,
-                       int64_t Hd, int64_t Wd, double tau, double sin_eps, uint8_t* lab, uint32_t* rk, uint32_t* ak,
-                       int64_t n, int32_t* hr, int32_t* ha, int32_t* br, int32_t* ba, float* rowbuf) {
-#if RUBIK_AVX512
-  if constexpr (ISA == 512)
-    return direction_avx512<NORMALS>(ds, dd, ns, p, Hs, Ws, Hd, Wd, tau, sin_eps, lab, rk, ak, n, hr, ha, br, ba,
-                                     rowbuf);
+template <int ISA>
+using Simd = std::conditional_t<ISA == 512, V16, V8>;  // the vector width of kernel ISA
+#else
+template <int ISA>
+using Simd = V8;
 #endif
-  return direction_avx2<NORMALS>(ds, dd, ns, p, Hs, Ws, Hd, Wd, tau, sin_eps, lab, rk, ak, n, hr, ha, br, ba, rowbuf);
-}
 
 constexpr int64_t SLACK = 16;  // vector stores of packed keys may write up to 16 lanes past the count
 constexpr int64_t HIST_SIZE = NCOPY * (NB_R + NB_A2);
@@ -851,8 +754,9 @@ int64_t direction_f32(const float* ds, const float* dd, const float* ns, const d
   int32_t* ba = br + Ws + SLACK;
   float* rowbuf = reinterpret_cast<float*>(ba + Ws + SLACK);
   int32_t *hr = hist, *ha = hist + NCOPY * NB_R;
-  return ns ? direction_simd<ISA, true>(ds, dd, ns, P, Hs, Ws, Hd, Wd, tau, sin_eps, lab, rk, ak, n, hr, ha, br, ba, rowbuf)
-            : direction_simd<ISA, false>(ds, dd, ns, P, Hs, Ws, Hd, Wd, tau, sin_eps, lab, rk, ak, n, hr, ha, br, ba, rowbuf);
+  using S = Simd<ISA>;
+  return ns ? direction_simd<S, true>(ds, dd, ns, P, Hs, Ws, Hd, Wd, tau, sin_eps, lab, rk, ak, n, hr, ha, br, ba, rowbuf)
+            : direction_simd<S, false>(ds, dd, ns, P, Hs, Ws, Hd, Wd, tau, sin_eps, lab, rk, ak, n, hr, ha, br, ba, rowbuf);
 }
 
 // Median scale ratio and angle of the keys rk/ak[0:n] and rk2/ak2[0:n2] (NaN for none), from
