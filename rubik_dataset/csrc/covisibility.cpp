@@ -280,11 +280,12 @@ int pair_criteria(const T* d1, const T* d2, const T* n1, const T* n2, const doub
 
 #if RUBIK_AVX2
 // ======================================================================================
-// float32 on AVX2 + FMA + BMI2 (x86-64 since 2013): the tests of `direction`, 8 pixels
-// at a time, written with intrinsics because the compiler's version of that loop is bound
-// by its gathers and mask spills. What differs:
+// float32 on AVX2 + FMA + BMI2 (x86-64 since 2013) or AVX-512: the tests of `direction`,
+// 8 or 16 pixels at a time (direction_simd, written once against the V8 / V16 operations
+// below), with intrinsics because the compiler's version of that loop is bound by its
+// gathers and mask spills. What differs:
 // - bilinear taps: per pixel two 8-byte loads ((o, o+1) and (o+W, o+W+1)) and a 4×4
-//   transpose per 8 pixels, instead of four 8-lane gathers (several times slower here);
+//   transpose per block, instead of four gathers (several times slower here);
 //   an invalid tap needs one test only (min of the taps > 0): NaN and inf taps make the
 //   sample NaN or inf, which fails the depth test;
 // - each row runs in two stages, projection then sampling and tests, which keeps each
