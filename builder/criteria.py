@@ -17,6 +17,7 @@ Chunk columns: `i`, `j` (int32, pair indices into the scene's images.parquet),
 from __future__ import annotations
 
 import threading
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -207,21 +208,20 @@ def iter_results(dense_scene_dir: Path):
 # --------------------------------------------------------------------------- labels of released pairs
 class ImageMaps:
     """Maps of arbitrary images (not a scene's index): `get(name) -> (depth, normals, K)` at the
-    working resolution, loaded on first use by `load(name)` and kept."""
+    working resolution, loaded on first use by `load(name)`; the last `keep` images stay in
+    memory (an import's 30 k images would not fit: 1.4 MB each at 400×225)."""
 
-    def __init__(self, load):
-        self._load, self._maps = load, {}
+    def __init__(self, load, keep: int = 512):
+        self._load, self._maps, self._keep = load, OrderedDict(), int(keep)
 
     def get(self, name: str):
-        if name not in self._maps:
+        if name in self._maps:
+            self._maps.move_to_end(name)
+        else:
             self._maps[name] = self._load(name)
+            if len(self._maps) > self._keep:
+                self._maps.popitem(last=False)
         return self._maps[name]
-
-    def __contains__(self, name: str) -> bool:
-        return name in self._maps
-
-    def items(self):
-        return self._maps.items()
 
 
 def label_pairs(maps: ImageMaps, names1, names2, cam2_from_cam1: np.ndarray, params: LabelParams,

@@ -18,6 +18,11 @@ from rubik_dataset.resources import dataset_card_template
 
 PLACEHOLDER = re.compile(r"\{\{\s*([a-z_]+)\s*\}\}")
 CONFIGS = (schema.PAIRS_CONFIG, schema.IMAGES_CONFIG, schema.DEPTH_CONFIG)
+OPTIONAL_CONFIGS = (schema.EVAL_DEPTH_CONFIG,)  # listed only when the release has them
+
+
+def configs_of(counts: dict[str, int]) -> list[str]:
+    return list(CONFIGS) + [c for c in OPTIONAL_CONFIGS if counts.get(c)]
 
 
 def front_matter(split: str, counts: dict[str, int], version: str) -> str:
@@ -32,11 +37,11 @@ def front_matter(split: str, counts: dict[str, int], version: str) -> str:
         "configs": [
             {"config_name": c, "data_files": [{"split": split, "path": f"data/{c}/{split}-*.parquet"}],
              **({"default": True} if c == schema.PAIRS_CONFIG else {})}
-            for c in CONFIGS
+            for c in configs_of(counts)
         ],
         "dataset_info": [
             {"config_name": c, "features": schema.hf_features_yaml(c)}
-            for c in CONFIGS
+            for c in configs_of(counts)
         ],
     }
     return "---\n" + yaml.safe_dump(meta, sort_keys=False, allow_unicode=True, width=100) + "---\n"
@@ -125,11 +130,30 @@ def render_card(
         "pair_columns": column_table(schema.PAIRS_CONFIG),
         "image_columns": column_table(schema.IMAGES_CONFIG),
         "depth_columns": column_table(schema.DEPTH_CONFIG),
+        "eval_depth": eval_depth_text(counts.get(schema.EVAL_DEPTH_CONFIG, 0), stats.get("eval_depth"),
+                                      (stats.get("config_bytes") or {}).get(schema.EVAL_DEPTH_CONFIG, 0)),
         "config": "```json\n" + _json(config) + "\n```",
     }
     body = render(ctx, template)
     body = re.sub(r"\A---\n.*?\n---\n", "", body, count=1, flags=re.S)  # the template's own front matter, if any
     return front_matter(split, counts, version) + body
+
+
+def eval_depth_text(n_maps: int, info: dict | None, stored_bytes: int = 0) -> str:
+    """The card's paragraph on the `eval_depth` config: what it is and what it costs."""
+    if not n_maps:
+        return ("This release has no `eval_depth` config: `rubik eval` recovers the metric scale from the "
+                "`depth` config above.")
+    info = info or {}
+    size = info.get("size") or ["?", "?"]
+    mb = stored_bytes / 1e6
+    raw = info.get("raw_bytes", 0) / 1e6
+    return (f"`eval_depth` (one row per image; the same columns as `depth`): the evaluator's depth at the maps' "
+            f"native resolution, {size[0]}×{size[1]} {info.get('dtype', 'float16')} from `{info.get('source')}`, "
+            "which `rubik eval` samples at the nearest pixel for the metric scale (the authors' protocol). "
+            f"Storage: {n_maps} maps, {mb:,.1f} MB in the release ({mb / max(n_maps, 1):.2f} MB a map; "
+            f"{raw:,.1f} MB uncompressed), against 5.76 MB a map for the authors' float32 `.npy` files at "
+            "1600×900.\n\n" + column_table(schema.EVAL_DEPTH_CONFIG))
 
 
 def _json(obj) -> str:

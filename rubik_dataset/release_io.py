@@ -51,6 +51,7 @@ from rubik_dataset.schema import (
     BOXES_FILE,
     CARD_FILE,
     DEPTH_CONFIG,
+    EVAL_DEPTH_CONFIG,
     IMAGES_CONFIG,
     MANIFEST_FILE,
     PAIRS_CONFIG,
@@ -65,8 +66,13 @@ CRITERION_ARGS = {"overlap": "overlap_pct", "scale": "scale_ratio", "angle": "vi
 PAIRS_PER_SHARD = 5000
 IMAGES_PER_SHARD = 50000
 DEPTH_PER_SHARD = 500
-SHARD_ROWS = {PAIRS_CONFIG: PAIRS_PER_SHARD, IMAGES_CONFIG: IMAGES_PER_SHARD, DEPTH_CONFIG: DEPTH_PER_SHARD}
+EVAL_DEPTH_PER_SHARD = 64   # native-resolution maps: 1600×900 float16 is 2.9 MB a row
+SHARD_ROWS = {PAIRS_CONFIG: PAIRS_PER_SHARD, IMAGES_CONFIG: IMAGES_PER_SHARD, DEPTH_CONFIG: DEPTH_PER_SHARD,
+              EVAL_DEPTH_CONFIG: EVAL_DEPTH_PER_SHARD}
 ROW_GROUP_ROWS = 256
+# one native map per row group: the evaluator reads one image at a time, and a row group is
+# the unit Parquet decompresses
+CONFIG_ROW_GROUP_ROWS = {EVAL_DEPTH_CONFIG: 1}
 COMPRESSION = "zstd"
 COMPRESSION_LEVEL = 6
 
@@ -258,11 +264,13 @@ class DepthStore:
         self.where = where
         self._files = [pq.ParquetFile(f) for f in files]
         self._index: dict[str, tuple[int, int, int]] = {}
-        for fi, pf in enumerate(self._files):
-            for rg in range(pf.num_row_groups):
-                names = pf.read_row_group(rg, columns=["image"]).column("image").to_pylist()
-                for ri, name in enumerate(names):
-                    self._index[name] = (fi, rg, ri)
+        for fi, pf in enumerate(self._files):  # one read of the image column per file
+            names = pf.read(columns=["image"]).column("image").to_pylist()
+            sizes = [pf.metadata.row_group(g).num_rows for g in range(pf.num_row_groups)]
+            rg = np.repeat(np.arange(len(sizes)), sizes)
+            first = np.concatenate([[0], np.cumsum(sizes)])[rg]
+            for k, name in enumerate(names):
+                self._index[name] = (fi, int(rg[k]), k - int(first[k]))
         self._cache: OrderedDict = OrderedDict()
         self._cache_size = cache_row_groups
         self._lock = threading.Lock()
@@ -338,6 +346,10 @@ class Release:
     def read_images(self, columns: Iterable[str] | None = None) -> pa.Table:
         return read_table(self.files(IMAGES_CONFIG), IMAGES_CONFIG, None, columns)
 
+    def has(self, config: str) -> bool:
+        """Whether the release holds `config` (e.g. 'eval_depth', 'depth')."""
+        return bool(config_files(self.dir, config))
+
     def depth(self, config: str = DEPTH_CONFIG) -> DepthStore:
         """The depth maps of `config` ('depth', the working-resolution maps, or 'eval_depth')."""
         if config not in self._depth:
@@ -385,6 +397,19 @@ def read_pairs(release_dir, split: str | None = None, boxes=None, overlap=None, 
 
 
 # =========================================================================== writing
+class LazyTable:
+    """Rows of one config built on demand, shard by shard (`make(start, stop) -> pa.Table`), so a
+    config far larger than memory (native-resolution depth maps) is never held at once.
+    `write_release` takes one wherever it takes a table."""
+
+    def __init__(self, schema: pa.Schema, num_rows: int, make):
+        self.schema, self.num_rows, self._make = schema, int(num_rows), make
+
+    def slice(self, offset: int, length: int) -> pa.Table:
+        stop = min(self.num_rows, offset + length)
+        return self._make(offset, stop).cast(self.schema)
+
+
 def write_parquet(table: pa.Table, path: Path, row_group_rows: int = ROW_GROUP_ROWS) -> None:
     """Parquet with fixed row groups and compression, no user metadata beyond the schema."""
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -393,12 +418,13 @@ def write_parquet(table: pa.Table, path: Path, row_group_rows: int = ROW_GROUP_R
                    use_dictionary=True)
 
 
-def write_sharded(table: pa.Table, folder: Path, split: str, rows_per_shard: int) -> list[Path]:
+def write_sharded(table: pa.Table | LazyTable, folder: Path, split: str, rows_per_shard: int,
+                  row_group_rows: int = ROW_GROUP_ROWS) -> list[Path]:
     n_shards = max(1, -(-table.num_rows // rows_per_shard))
     paths = []
     for k in range(n_shards):
         p = folder / f"{split}-{k:05d}-of-{n_shards:05d}.parquet"
-        write_parquet(table.slice(k * rows_per_shard, rows_per_shard), p)
+        write_parquet(table.slice(k * rows_per_shard, rows_per_shard), p, row_group_rows)
         paths.append(p)
     return paths
 
@@ -445,8 +471,8 @@ def _describe(out: Path) -> str:
         return "unreadable manifest"
 
 
-def write_release(out, tables: dict[str, pa.Table], *, split: str, boxes, box_counts: list[dict], version: str,
-                  card_config: dict, card_stats: dict, scenes: list[str], manifest_extra: dict,
+def write_release(out, tables: dict[str, pa.Table | LazyTable], *, split: str, boxes, box_counts: list[dict],
+                  version: str, card_config: dict, card_stats: dict, scenes: list[str], manifest_extra: dict,
                   extra_files: dict[str, bytes] | None = None, progress: bool = True) -> Path:
     """Write a release at `out` and return it: the data configs of `tables` (each sharded,
     files named after `split`), boxes.json, the dataset card, and manifest.json (versions,
@@ -461,16 +487,18 @@ def write_release(out, tables: dict[str, pa.Table], *, split: str, boxes, box_co
             continue
         if table.schema.names != arrow_schema(config).names:
             raise RubikError(f"write_release: the {config} table's columns differ from the release format")
-        write_sharded(table, stage / "data" / config, split, SHARD_ROWS.get(config, DEPTH_PER_SHARD))
+        write_sharded(table, stage / "data" / config, split, SHARD_ROWS.get(config, DEPTH_PER_SHARD),
+                      CONFIG_ROW_GROUP_ROWS.get(config, ROW_GROUP_ROWS))
         counts[config] = table.num_rows
     write_json(stage / BOXES_FILE, {"boxes": boxes_to_json(boxes), "counts": box_counts,
                                     "pairs_per_box": card_config.get("pairs_per_box"), "seed": card_config.get("seed")})
     for rel, data in (extra_files or {}).items():
         (stage / rel).parent.mkdir(parents=True, exist_ok=True)
         (stage / rel).write_bytes(data)
+    config_bytes = {c: sum(p.stat().st_size for p in (stage / "data" / c).glob("*.parquet")) for c in counts}
     (stage / CARD_FILE).write_text(render_card(split=split, counts=counts, version=version, boxes=boxes,
                                                box_counts=box_counts, scenes=scenes, config=card_config,
-                                               stats=card_stats))
+                                               stats={**card_stats, "config_bytes": config_bytes}))
     manifest = {"name": "RUBIK", "release_version": version, "format_version": schema.RELEASE_FORMAT_VERSION,
                 "builder_version": __version__, **manifest_extra}
     manifest["counts"] = {**counts, **manifest_extra.get("counts", {})}

@@ -4,6 +4,11 @@ Builder, loaders, evaluator and the dataset card all read this module, so the
 format has one definition. Matrices are stored as nested lists (3×3 / 4×4
 float64), label maps as lossless PNG (HF `Image`), depth as `.npy` bytes of a
 float16 array (lossless at the 0.05 % level, readable with plain NumPy).
+
+Two depth configs may be present: `depth`, the maps at the working resolution that the
+labels were computed from, and `eval_depth` (optional), the evaluator's depth at the
+maps' native resolution (what the authors' protocol samples for the metric scale),
+float16 or float32. Both have the same columns; `rubik eval` prefers `eval_depth`.
 """
 from __future__ import annotations
 
@@ -22,6 +27,8 @@ SUPPORTED_FORMAT_VERSIONS = ("1.0",)
 PAIRS_CONFIG = "pairs"
 IMAGES_CONFIG = "images"
 DEPTH_CONFIG = "depth"
+EVAL_DEPTH_CONFIG = "eval_depth"
+DEPTH_DTYPES = ("float16", "float32")  # how a depth config may store its maps
 MANIFEST_FILE = "manifest.json"
 BOXES_FILE = "boxes.json"
 CARD_FILE = "README.md"
@@ -101,7 +108,19 @@ DEPTH_COLUMNS: tuple[Column, ...] = (
     Column("provider", pa.string(), "string", "depth provider and its configuration key"),
 )
 
-CONFIG_COLUMNS = {PAIRS_CONFIG: PAIR_COLUMNS, IMAGES_CONFIG: IMAGE_COLUMNS, DEPTH_CONFIG: DEPTH_COLUMNS}
+EVAL_DEPTH_COLUMNS: tuple[Column, ...] = (
+    Column("image", pa.string(), "string", "image path relative to the nuScenes root"),
+    Column("depth", pa.binary(), "binary",
+           ".npy bytes of a float16 or float32 H×W z-depth map in metres at its native resolution, 0 = unknown"),
+    Column("depth_width", pa.int32(), "int32", "width of the depth map"),
+    Column("depth_height", pa.int32(), "int32", "height of the depth map"),
+    Column("K_depth", MAT3, _m(3), "intrinsics rescaled to the depth map (SPEC §1)"),
+    Column("provider", pa.string(), "string", "depth source and its configuration key"),
+)
+
+CONFIG_COLUMNS = {PAIRS_CONFIG: PAIR_COLUMNS, IMAGES_CONFIG: IMAGE_COLUMNS, DEPTH_CONFIG: DEPTH_COLUMNS,
+                  EVAL_DEPTH_CONFIG: EVAL_DEPTH_COLUMNS}
+DEPTH_CONFIGS = (DEPTH_CONFIG, EVAL_DEPTH_CONFIG)
 
 
 def arrow_schema(config: str = PAIRS_CONFIG) -> pa.Schema:
@@ -190,15 +209,25 @@ def depth_from_float16(d16: np.ndarray) -> np.ndarray:
     return d
 
 
-def encode_depth(depth: np.ndarray) -> bytes:
-    """float H×W metres -> the release's `.npy` bytes of float16, 0 = unknown."""
+def depth_to_stored(depth: np.ndarray, dtype: str = "float16") -> np.ndarray:
+    """float H×W metres -> the stored array: float16 (`depth_to_float16`) or float32, 0 = unknown."""
+    if dtype == "float16":
+        return depth_to_float16(depth)
+    if dtype != "float32":
+        raise ValueError(f"depth dtype: expected one of {DEPTH_DTYPES}, got {dtype!r}")
+    d = np.asarray(depth, dtype=np.float32)
+    return np.where(np.isfinite(d) & (d > 0), d, np.float32(0))
+
+
+def encode_depth(depth: np.ndarray, dtype: str = "float16") -> bytes:
+    """float H×W metres -> the release's `.npy` bytes (float16 unless `dtype`), 0 = unknown."""
     buf = io.BytesIO()
-    np.save(buf, depth_to_float16(depth), allow_pickle=False)
+    np.save(buf, depth_to_stored(depth, dtype), allow_pickle=False)
     return buf.getvalue()
 
 
 def decode_depth(blob: bytes) -> np.ndarray:
-    """.npy bytes -> float32 H×W, NaN where unknown."""
+    """.npy bytes (float16 or float32) -> float32 H×W, NaN where unknown."""
     return depth_from_float16(np.load(io.BytesIO(blob), allow_pickle=False))
 
 

@@ -294,3 +294,37 @@ def write_test_release(
             manifest_extra={"split": split, "scenes": scenes, "source": {"dataset": "hand-made"}},
             progress=False,
         )
+
+
+# --------------------------------------------------------------------------- the authors' file
+def official_file(pairs_per_box: int = 500, n_scenes: int = 85, boxes=None, seed: int = 0, key=None,
+                  rel_pose_rows: int = 4) -> dict:
+    """A file in the authors' rubik.json layout (33 × 500 pairs over 85 scenes by default) with
+    nuScenes-like names `<log>__<CHANNEL>__<µs>.jpg`, nuScenes-like intrinsics and random rigid
+    poses; `key(box)` writes the box keys (default: the box id). Images do not exist: for
+    parsing benchmarks and format tests."""
+    from rubik_dataset.conventions import CAMERA_CHANNELS
+    from rubik_dataset.geometry import quaternion_to_matrix
+
+    rng = np.random.default_rng(seed)
+    boxes = paper_boxes() if boxes is None else boxes
+    key = key or (lambda b: str(b.id))
+    scenes = [f"scene-{k:04d}" for k in range(n_scenes)]
+    logs = [f"n015-2018-07-{1 + k % 28:02d}-11-{k % 60:02d}-{k % 60:02d}+0800" for k in range(n_scenes)]
+    n = len(boxes) * pairs_per_box
+    q = rng.normal(size=(n, 4))
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, :3, :3] = np.asarray(quaternion_to_matrix(q / np.linalg.norm(q, axis=1, keepdims=True)))
+    T[:, :3, 3] = rng.normal(0, 5, (n, 3))
+    K = np.tile(NUSC_K, (n, 1, 1))
+    K[:, :2, 2] += rng.normal(0, 5, (n, 2))
+    scene = rng.integers(n_scenes, size=n)
+    cams = rng.integers(6, size=(n, 2))
+    stamps = 1531883530000000 + rng.integers(0, 20_000_000, size=(n, 1)) + rng.integers(0, 3_000_000, size=(n, 2))
+    out: dict = {}
+    for i in range(n):
+        s = int(scene[i])
+        names = [f"{logs[s]}__{CAMERA_CHANNELS[int(cams[i, j])]}__{int(stamps[i, j])}.jpg" for j in range(2)]
+        entry = {"K1": K[i].tolist(), "K2": K[i].tolist(), "rel_pose": T[i, :rel_pose_rows].tolist()}
+        out.setdefault(key(boxes[i // pairs_per_box]), {}).setdefault(scenes[s], {})[str(tuple(names))] = entry
+    return out

@@ -33,8 +33,6 @@ from rubik_dataset.errors import ConfigError, ReleaseError
 from rubik_dataset.schema import (
     BOXES_FILE,
     CONFIG_COLUMNS,
-    DEPTH_CONFIG,
-    IMAGES_CONFIG,
     MANIFEST_FILE,
     PAIRS_CONFIG,
     SUPPORTED_FORMAT_VERSIONS,
@@ -277,7 +275,7 @@ def _config_rows(release_dir: Path, config: str) -> int:
 def _check_manifest(release_dir: Path, manifest: dict, rep: VerifyReport) -> None:
     """What the manifest claims (counts, split, scenes) against what the data files hold."""
     counts = manifest.get("counts") or {}
-    for config in (PAIRS_CONFIG, IMAGES_CONFIG, DEPTH_CONFIG):
+    for config in CONFIG_COLUMNS:
         want = counts.get(config)
         if want is None:
             continue

@@ -147,7 +147,7 @@ def test_malformed_files_name_the_box_scene_and_key(tmp_path, world_root, data, 
 
 
 def test_import_errors_for_unknown_boxes_and_missing_images(tmp_path, world_root):
-    with pytest.raises(InputDataError, match=r"box key 'hard'"):
+    with pytest.raises(InputDataError, match=r"box keys \['hard'\]: not one of the forms.*--box-map"):
         import_official(_write(tmp_path, {"hard": {"s": {KEY: GOOD}}}), world_root, tmp_path / "o", progress=False)
     with pytest.raises(InputDataError, match=r"box 99 is not in the box set"):
         import_official(_write(tmp_path, {"99": {"s": {KEY: GOOD}}}), world_root, tmp_path / "o", progress=False)

@@ -111,3 +111,61 @@ def test_pixel_mode_is_at_least_as_accurate_on_average():
         for mode in errs:
             errs[mode].append(max(_errors(estimate_relative_pose(p.kpts1, p.kpts2, p.K1, p.K2, mode=mode), p.T)))
     assert np.median(errs["pixel"]) <= np.median(errs["paper"]) * 1.1
+
+
+def _authors_estimate_pose_fundamental(kpts0, kpts1, K0, K1, thresh, conf=0.99999):
+    """The authors' estimate_pose_fundamental (RUBIK eval.py), transcribed."""
+    if len(kpts0) < 7:
+        return None
+    F, mask = cv2.findFundamentalMat(kpts0, kpts1, ransacReprojThreshold=thresh, confidence=conf,
+                                     method=cv2.USAC_MAGSAC)
+    if F is None:
+        return None
+    E = K1.T @ F @ K0
+    best_num_inliers = 0
+    ret = None
+    for _E in np.split(E, len(E) / 3):
+        n, R, t, _ = cv2.recoverPose(_E, kpts0, kpts1, np.eye(3), 1e9, mask=mask)
+        if n > best_num_inliers:
+            ret = (R, t[:, 0], mask.ravel() > 0)
+            best_num_inliers = n
+    return ret
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_fundamental_mode_matches_the_authors_code(seed):
+    p = random_problem(400, noise_px=1.0, outliers=0.3, seed=seed)
+    R, t, inl = _authors_estimate_pose_fundamental(p.kpts1, p.kpts2, p.K1, p.K2, 0.5)
+    res = estimate_relative_pose(p.kpts1, p.kpts2, p.K1, p.K2, mode="fundamental")
+    np.testing.assert_allclose(res.R, R, atol=1e-12)
+    np.testing.assert_allclose(res.t, t / np.linalg.norm(t), atol=1e-12)
+    np.testing.assert_array_equal(res.inliers, inl)
+    rot, ang = _errors(res, p.T)
+    assert rot < 0.5 and ang < 3.0
+    assert not estimate_relative_pose(p.kpts1[:6], p.kpts2[:6], p.K1, p.K2, mode="fundamental")
+
+
+def test_recover_pose_is_opencvs():
+    """The vectorised recoverPose gives OpenCV's count, R, t and mask, in every way the modes call it."""
+    from rubik_dataset.evaluation.pose import normalize_points, recover_pose
+    from rubik_dataset.testing import street_problem
+
+    rng = np.random.default_rng(0)
+    calls = 0
+    for k in range(16):
+        T = relative_motion(rng.uniform(-20, 20), (rng.uniform(-2, 2), rng.uniform(-0.2, 0.2), rng.uniform(0.3, 8)))
+        make = random_problem if k % 2 else street_problem
+        p = make(600, noise_px=float(rng.choice([0.0, 1.0, 2.0])), outliers=float(rng.choice([0.0, 0.3])), seed=k, T=T)
+        n1, n2 = normalize_points(p.kpts1, p.K1), normalize_points(p.kpts2, p.K2)
+        E, mask = cv2.findEssentialMat(n1, n2, np.eye(3), method=cv2.USAC_MAGSAC, prob=0.99999,
+                                       threshold=0.5 / p.K1[0, 0])
+        f = p.K1[0, 0]
+        for Ek in np.split(E, E.shape[0] // 3):
+            for a, b, cam in ((n1, n2, np.eye(3)), (n1 * f, n2 * f, np.diag([f, f, 1.0])),
+                              (p.kpts1, p.kpts2, np.eye(3))):  # normalised, pixel mode, the authors' F mode
+                n_cv, R_cv, t_cv, m_cv = cv2.recoverPose(Ek, a, b, cam, mask=mask.copy())
+                n, R, t, m = recover_pose(Ek, a, b, cam, mask)
+                assert n == n_cv and np.array_equal(R, R_cv) and np.array_equal(t, t_cv)
+                np.testing.assert_array_equal(m, m_cv.ravel() > 0)
+                calls += 1
+    assert calls >= 48

@@ -129,7 +129,30 @@ def depth_npy_bytes(cache_dir: str | Path, filename: str) -> bytes:
         raise _unreadable(path, filename, e) from e
 
 
-def _map_source(path: Path) -> tuple[int, int] | None:
+def npy_header(blob_or_file) -> tuple[tuple[int, ...], np.dtype]:
+    """(shape, dtype) of `.npy` bytes or an open file, read from the header only."""
+    f = io.BytesIO(blob_or_file) if isinstance(blob_or_file, (bytes, bytearray, memoryview)) else blob_or_file
+    major, _ = np.lib.format.read_magic(f)
+    read = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+    shape, _, dtype = read(f)
+    return shape, dtype
+
+
+def record_meta(cache_dir: str | Path, filename: str) -> tuple[tuple[int, int], np.ndarray]:
+    """((w, h), K) of a cached map without decoding the maps."""
+    path = map_path(cache_dir, filename)
+    try:
+        with zipfile.ZipFile(path) as z:
+            with z.open("depth.npy") as f:
+                shape, _ = npy_header(f)
+            with z.open("K.npy") as f:
+                K = np.load(io.BytesIO(f.read()), allow_pickle=False)
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as e:
+        raise _unreadable(path, filename, e) from e
+    return (int(shape[1]), int(shape[0])), np.asarray(K, np.float64).reshape(3, 3)
+
+
+def map_source(path: Path) -> tuple[int, int] | None:
     """(size, mtime_ns) recorded in a map file, None when unreadable (then it is recomputed)."""
     try:
         with np.load(path) as z:
@@ -296,7 +319,7 @@ def main(root, lifted_dir, out_dir, provider: str = "truth", provider_conf: dict
         p = map_path(cache, it.request.filename)
         if overwrite or not p.exists():
             todo.append(it)
-        elif _map_source(p) != _identity(it.request):
+        elif map_source(p) != _identity(it.request):
             stale.append(it)
     if stale and not (refresh or overwrite):
         raise StaleStageError(
@@ -328,7 +351,7 @@ def _write_index(cache: Path, items: list[DepthItem], resolution) -> None:
         if (w, h) != tuple(expect):
             raise StaleStageError(f"{path} is {w}×{h}, expected {expect[0]}×{expect[1]}: delete it (or pass --refresh)")
         v = rec.depth[np.isfinite(rec.depth)]
-        src = _map_source(path) or (-1, -1)
+        src = map_source(path) or (-1, -1)
         rows["filename"].append(r.filename)
         rows["scene"].append(it.scene)
         rows["channel"].append(it.channel)

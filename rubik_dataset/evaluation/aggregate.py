@@ -8,10 +8,18 @@
   ranked among the methods that have results for it;
 - time = median `time_ms` per pair.
 
+Pairs scored without a metric scale (no depth: `success` and `trans_err_m` null) count in
+the rotation and direction metrics and are left out of success and metric-translation
+metrics (a method whose every pair is unscored has no success rate, not 0 %).
+
+Next to these means over boxes (the paper's), `pooled_table` gives the numbers other
+ports of the benchmark report: success and AUCs over all pairs at once (LoMa style).
+
 Everything here is a pure function of a pandas DataFrame of SPEC §6 rows.
 """
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +33,9 @@ from rubik_dataset.evaluation.metrics import (
     ROT_THRESHOLD_DEG,
     TRANS_THRESHOLD_M,
     error_auc_batch,
+    pose_auc,
+    rotation_auc,
+    translation_auc,
 )
 
 SPEC_COLUMNS = ("method", "pair_id", "box", "overlap_bin", "scale_bin", "angle_bin", "rot_err_deg", "trans_err_m",
@@ -68,7 +79,10 @@ def check_results(df: pd.DataFrame) -> pd.DataFrame:
         df[c] = df[c].astype(np.int64)
     for c in ("rot_err_deg", "trans_err_m", "trans_err_deg", "time_ms"):
         df[c] = df[c].astype(np.float64)
-    df["success"] = df["success"].astype(bool)
+    df["success"] = df["success"].astype(np.float64)  # 1, 0, NaN = not scored (no metric scale)
+    if "unscored_reason" not in df:
+        df["unscored_reason"] = ""
+    df["unscored_reason"] = df["unscored_reason"].fillna("")
     bins = df.groupby("box")[["overlap_bin", "scale_bin", "angle_bin"]].nunique()
     bad = bins[(bins > 1).any(axis=1)]
     if len(bad):
@@ -89,7 +103,8 @@ def per_box(df: pd.DataFrame, column: str = "success") -> pd.DataFrame:
 
 def per_box_rates(df: pd.DataFrame) -> dict[str, pd.DataFrame]:
     """Success, R@5° and t@2m per (method, box), in %."""
-    d = df.assign(rot_ok=df.rot_err_deg < ROT_THRESHOLD_DEG, trans_ok=df.trans_err_m < TRANS_THRESHOLD_M)
+    trans_ok = np.where(df.trans_err_m.isna(), np.nan, df.trans_err_m < TRANS_THRESHOLD_M)
+    d = df.assign(rot_ok=df.rot_err_deg < ROT_THRESHOLD_DEG, trans_ok=trans_ok)
     return {"success": per_box(d, "success"), "rot": per_box(d, "rot_ok"), "trans": per_box(d, "trans_ok")}
 
 
@@ -134,7 +149,8 @@ def main_table(df: pd.DataFrame) -> pd.DataFrame:
     s = per_box(df)
     out = pd.DataFrame({"avg_rank": average_rank(s), "success_pct": whole(s), "median_time_ms": median_time(df),
                         "n_boxes": s.notna().sum(axis=1), "n_pairs": df.groupby("method").size(),
-                        "n_failed": df.groupby("method")["rot_err_deg"].apply(lambda x: int(np.isinf(x).sum()))})
+                        "n_failed": df.groupby("method")["rot_err_deg"].apply(lambda x: int(np.isinf(x).sum())),
+                        "n_unscored": df.groupby("method")["success"].apply(lambda x: int(x.isna().sum()))})
     out.index.name = "method"
     return out.reset_index().sort_values(["avg_rank", "method"]).reset_index(drop=True)
 
@@ -165,17 +181,34 @@ def _pose_err(g):
     return np.maximum(g.rot_err_deg.to_numpy(), g.trans_err_deg.to_numpy())
 
 
+def _aucs(g) -> dict:
+    """The AUCs (in %) of one group of rows: pose (max(R, t-angle)), rotation only, metric translation."""
+    a = pose_auc(g.rot_err_deg.to_numpy(), g.trans_err_deg.to_numpy(), AUC_THRESHOLDS_DEG)
+    t = translation_auc(g.trans_err_m.to_numpy(), AUC_THRESHOLDS_M)
+    r = rotation_auc(g.rot_err_deg.to_numpy(), AUC_THRESHOLDS_DEG)
+    return {**{f"auc@{x:g}deg": 100 * v for x, v in zip(AUC_THRESHOLDS_DEG, a)},
+            **{f"auc@{x:g}m": 100 * v for x, v in zip(AUC_THRESHOLDS_M, t)},
+            **{f"rot_auc@{x:g}deg": 100 * v for x, v in zip(AUC_THRESHOLDS_DEG, r)}}
+
+
 def auc_table(df: pd.DataFrame) -> pd.DataFrame:
-    """Per method: AUC of max(R, t-angle) at 5/10/20° and of the metric translation at 0.5/1/2 m,
-    each the mean over boxes of the per-box AUC (in %), like the success."""
-    rows = []
-    for m, b, g in _groups(df):
-        a = error_auc_batch(_pose_err(g)[None], AUC_THRESHOLDS_DEG)[0]
-        t = error_auc_batch(g.trans_err_m.to_numpy()[None], AUC_THRESHOLDS_M)[0]
-        rows.append({"method": m, "box": b, **{f"auc@{x:g}deg": 100 * v for x, v in zip(AUC_THRESHOLDS_DEG, a)},
-                     **{f"auc@{x:g}m": 100 * v for x, v in zip(AUC_THRESHOLDS_M, t)}})
-    per = pd.DataFrame(rows)
+    """Per method: AUC of max(R, t-angle) at 5/10/20°, of the metric translation at 0.5/1/2 m and
+    of the rotation alone at 5/10/20°, each the mean over boxes of the per-box AUC (in %), like
+    the success."""
+    per = pd.DataFrame([{"method": m, "box": b, **_aucs(g)} for m, b, g in _groups(df)])
     return per.drop(columns="box").groupby("method").mean().reset_index(), per
+
+
+def pooled_table(df: pd.DataFrame) -> pd.DataFrame:
+    """Per method, over all its pairs at once (every pair weighs the same, not every box): success,
+    pose AUC, rotation AUC and metric-translation AUC (in %), as other ports of the benchmark
+    report them. Unscored pairs (no metric scale) are left out of success and metric AUCs."""
+    rows = []
+    for m, g in df.groupby("method", sort=True):
+        succ = g.success.dropna()
+        rows.append({"method": m, "n_pairs": len(g), "n_scored": len(succ),
+                     "success_pct": 100 * succ.mean() if len(succ) else np.nan, **_aucs(g)})
+    return pd.DataFrame(rows)
 
 
 def bootstrap(df: pd.DataFrame, n_boot: int = 1000, seed: int = 0,
@@ -190,7 +223,9 @@ def bootstrap(df: pd.DataFrame, n_boot: int = 1000, seed: int = 0,
     for m, b, g in _groups(df):
         n = len(g)
         idx = rng.integers(0, n, size=(n_boot, n))
-        succ = g.success.to_numpy()[idx].mean(1) * 100
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # every pair unscored: NaN, not an error
+            succ = np.nanmean(g.success.to_numpy()[idx], 1) * 100
         auc = error_auc_batch(_pose_err(g)[idx], [10.0])[:, 0] * 100
         overall.setdefault(m, []).append((succ, auc))
         per_rows.append(
@@ -209,7 +244,9 @@ def bootstrap(df: pd.DataFrame, n_boot: int = 1000, seed: int = 0,
     per = pd.DataFrame(per_rows)
     rows = []
     for m, parts in overall.items():
-        s = np.mean([p[0] for p in parts], axis=0)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # boxes (or all) without a success rate
+            s = np.nanmean([p[0] for p in parts], axis=0)
         a = np.mean([p[1] for p in parts], axis=0)
         pm = per[per.method == m]
         rows.append(

@@ -64,9 +64,17 @@ def pose_auc(rot_err_deg, trans_err_deg, thresholds=AUC_THRESHOLDS_DEG) -> np.nd
     return error_auc(np.maximum(np.asarray(rot_err_deg), np.asarray(trans_err_deg)), thresholds)
 
 
+def rotation_auc(rot_err_deg, thresholds=AUC_THRESHOLDS_DEG) -> np.ndarray:
+    """AUC of the rotation error alone at 5/10/20° (defined without a metric scale)."""
+    return error_auc(rot_err_deg, thresholds)
+
+
 def translation_auc(trans_err_m, thresholds=AUC_THRESHOLDS_M) -> np.ndarray:
-    """AUC of the metric translation error at 0.5/1/2 m."""
-    return error_auc(trans_err_m, thresholds)
+    """AUC of the metric translation error at 0.5/1/2 m. NaN errors (pairs without a metric
+    scale, e.g. no depth) are left out rather than counted as failures; all-NaN gives NaN."""
+    e = np.asarray(trans_err_m, dtype=np.float64).ravel()
+    e = e[~np.isnan(e)]
+    return error_auc(e, thresholds)
 
 
 def error_auc_batch(errors, thresholds) -> np.ndarray:

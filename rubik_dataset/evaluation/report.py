@@ -7,8 +7,10 @@ Writes to the output folder:
 - `table_by_criterion.{csv,md,tex}`: success per criterion bin, columns named like the paper's
   `success_by_bin_pct` keys ('overlap 80-100', ..., 'whole');
 - `difficulty_levels.{csv,md,tex}`: boxes sorted by mean success over methods;
-- `table_auc.csv`, `table_ci.csv`, `table_by_box.csv`: AUC@5/10/20° and metric-translation AUCs,
-  bootstrap 95 % CIs overall and per box;
+- `table_auc.{csv,md,tex}`: AUC@5/10/20° of max(R, t-angle), metric-translation AUC@0.5/1/2 m and
+  rotation-only AUC@5/10/20°, each the mean over boxes;
+- `table_pooled.{csv,md,tex}`: success and the same AUCs pooled over all pairs (every pair weighs the same);
+- `table_ci.csv`, `table_by_box.csv`: bootstrap 95 % CIs overall and per box;
 - `paper_comparison.csv`: ours next to the paper's numbers for methods whose names match;
 - `fig_cumulative.png`, `fig_triangles_<method>.png`, `fig_box_heatmap.png`;
 - `report.md`: everything above in one page.
@@ -220,6 +222,7 @@ def main(results, out_dir, n_boot: int = 1000, seed: int = 0, paper_tables: dict
     crit = agg.by_criterion(s, boxes)
     levels = agg.difficulty_levels(df)
     auc, auc_box = agg.auc_table(df)
+    pooled = agg.pooled_table(df)
     ci, ci_box = agg.bootstrap(df, n_boot=n_boot, seed=seed)
     comp = paper_comparison(main_t, crit, paper)
 
@@ -228,6 +231,8 @@ def main(results, out_dir, n_boot: int = 1000, seed: int = 0, paper_tables: dict
     write_table(crit_t, out_dir, "table_by_criterion", best={c: "max" for c in crit.columns})
     write_table(levels, out_dir, "difficulty_levels")
     write_table(auc, out_dir, "table_auc", best={c: "max" for c in auc.columns if c != "method"})
+    write_table(pooled, out_dir, "table_pooled",
+                best={c: "max" for c in pooled.columns if c not in ("method", "n_pairs", "n_scored")})
     write_table(ci, out_dir, "table_ci", tex=False)
     by_box = (ci_box.merge(auc_box, on=["method", "box"])
               .merge(rates["rot"].stack().rename("rot5_pct").reset_index(), on=["method", "box"])
@@ -251,11 +256,15 @@ def main(results, out_dir, n_boot: int = 1000, seed: int = 0, paper_tables: dict
     if protocols is not None and len(protocols.drop_duplicates()) > 1:
         notes.append("Methods were evaluated with different pose/scale protocols: "
                      + ", ".join(f"{m} ({r.pose_mode}/{r.scale_method})" for m, r in protocols.iterrows()))
+    notes += unscored_notes(df)
     md = ["# RUBIK report", "", f"Results: {', '.join(str(p) for p in paths)}", ""]
     md += [f"> {n}" for n in notes] + ([""] if notes else [])
     md += ["## Benchmark results (success = R < 5° and t < 2 m; mean over boxes)", "", to_markdown(main_t)]
     md += ["## Success by criterion bin (%)", "", to_markdown(crit_t)]
-    md += ["## AUC (%)", "", to_markdown(auc)]
+    md += ["## AUC (%, mean over boxes)", "", "`auc@…deg`: max(rotation, translation angle); `auc@…m`: metric "
+           "translation; `rot_auc@…deg`: rotation alone.", "", to_markdown(auc)]
+    md += ["## Pooled over all pairs (%)", "", "Success and AUCs over all pairs at once (a pair weighs the same "
+           "whatever its box), as other ports of the benchmark report them.", "", to_markdown(pooled)]
     md += ["## Bootstrap 95 % confidence intervals (pairs resampled within boxes)", "", to_markdown(ci)]
     md += ["## Difficulty levels", "", to_markdown(levels)]
     if len(comp):
@@ -263,6 +272,25 @@ def main(results, out_dir, n_boot: int = 1000, seed: int = 0, paper_tables: dict
     md += ["## Figures", ""] + [f"![{f.stem}]({f.name})" for f in figs]
     (out_dir / "report.md").write_text("\n".join(md) + "\n")
     return out_dir
+
+
+def unscored_notes(df: pd.DataFrame) -> list[str]:
+    """Why a method has no (or a partial) success rate: its pairs scored without a metric scale."""
+    notes = []
+    for m, g in df.groupby("method", sort=True):
+        n = int(g.success.isna().sum())
+        if not n:
+            continue
+        reasons = sorted(set(g.unscored_reason[g.success.isna()]) - {""}) or ["no metric scale"]
+        why = reasons[0] + (f"; {len(reasons) - 1} other reason(s)" if len(reasons) > 1 else "")
+        if n == len(g):
+            notes.append(f"{m}: no success rate and no metric-translation metrics: none of its {n} pairs has a "
+                         f"metric scale ({why}). Its rotation and translation-direction metrics are scored: see "
+                         "`rot_auc@…` and `auc@…deg` in the AUC tables.")
+        else:
+            notes.append(f"{m}: {n} of {len(g)} pairs have no metric scale ({why}); its success and "
+                         "metric-translation metrics use the other pairs.")
+    return notes
 
 
 def configure_cli(parser: argparse.ArgumentParser) -> None:

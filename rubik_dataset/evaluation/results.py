@@ -42,6 +42,7 @@ RESULT_SCHEMA = pa.schema([
     ("match_ms", pa.float64()), ("pose_ms", pa.float64()), ("scale", pa.float64()),
     ("R_est", pa.list_(pa.float64())), ("t_est", pa.list_(pa.float64())),
     ("pose_mode", pa.string()), ("scale_method", pa.string()), ("error", pa.string()),
+    ("unscored_reason", pa.string()),
 ])
 SPEC_COLUMNS = [f.name for f in RESULT_SCHEMA][:13]
 
@@ -58,23 +59,31 @@ def row(method: str, rec: PairRecord, **kw) -> dict:
            "scale_bin": rec.scale_bin, "angle_bin": rec.angle_bin, "rot_err_deg": math.inf, "trans_err_m": math.inf,
            "trans_err_deg": math.inf, "success": False, "time_ms": math.nan, "n_matches": 0, "n_inliers": 0,
            "match_ms": math.nan, "pose_ms": math.nan, "scale": math.nan, "R_est": None, "t_est": None,
-           "pose_mode": None, "scale_method": None, "error": ""}
+           "pose_mode": None, "scale_method": None, "error": "", "unscored_reason": ""}
     out.update(kw)
     return out
 
 
-def score_pose(rec: PairRecord, R, t) -> dict:
-    """Errors and success of a metric pose estimate against the record's ground truth."""
+def score_pose(rec: PairRecord, R, t, unscored: str = "") -> dict:
+    """Errors and success of a metric pose estimate against the record's ground truth.
+
+    With `unscored` (why the translation has no metric scale, e.g. no depth), `t` is a
+    direction only: the rotation and translation-angle errors are scored, the metric
+    translation error and the success are null and the row carries the reason."""
     rot, tm, tdeg = pose_errors(R, t, rec.cam2_from_cam1)
     rot, tm, tdeg = float(rot), float(tm), float(tdeg)
-    return {
+    out = {
         "rot_err_deg": rot,
         "trans_err_m": tm,
         "trans_err_deg": tdeg,
         "success": bool(is_success(rot, tm)),
         "R_est": np.asarray(R, dtype=np.float64).ravel().tolist(),
         "t_est": np.asarray(t, dtype=np.float64).tolist(),
+        "unscored_reason": "",
     }
+    if unscored:
+        out.update(trans_err_m=None, success=None, unscored_reason=unscored)
+    return out
 
 
 # --------------------------------------------------------------------------- files

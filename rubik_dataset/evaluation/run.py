@@ -6,6 +6,12 @@
 Per pair: load both images, match (timed: `match_ms`), estimate the pose and its
 metric scale (timed: `pose_ms`), compare with the ground truth. `time_ms` is the
 matching time, as in the paper's Table 1 (the authors time the matcher only).
+
+The metric scale comes from the release's `eval_depth` config (native-resolution maps, the
+authors' protocol) when it has one, else from `depth` (`depth_config` chooses). A pair
+without depth (a release imported without it, or an image missing from the config) is
+still scored for rotation and translation direction; its metric translation error and
+success are null and `unscored_reason` says why: a run never stops for missing depth.
 Rows go through `results.run_rows` (a journal, so an interrupted run resumes where it
 stopped; the results file records the release's identity and the full configuration, and
 a rerun with anything different is refused). A pair whose matcher raises becomes a failure
@@ -30,16 +36,42 @@ from rubik_dataset.evaluation.matchers import PairContext, as_matches, get_match
 from rubik_dataset.evaluation.pose import POSE_MODES, estimate_relative_pose
 from rubik_dataset.evaluation.results import make_header, row, run_rows, score_pose
 from rubik_dataset.evaluation.scale import SCALE_METHODS, keypoints_to_depth, recover_metric_scale
-from rubik_dataset.release_io import DepthStore, open_release
+from rubik_dataset.release_io import DepthStore, Release, open_release
+from rubik_dataset.schema import DEPTH_CONFIG, DEPTH_CONFIGS, EVAL_DEPTH_CONFIG
+
+DEPTH_CHOICES = ("auto",) + DEPTH_CONFIGS
 
 
-def evaluate_pair(matcher, rec: PairRecord, images_root, depth: DepthStore, method: str, pose_mode: str,
+def depth_config_of(release: Release, choice: str = "auto") -> str | None:
+    """The depth config the metric scale uses: 'eval_depth' (native maps) when the release has it,
+    else 'depth'; None when it has neither. An explicit choice the release lacks is an error."""
+    if choice not in DEPTH_CHOICES:
+        raise ConfigError(f"depth_config: expected one of {DEPTH_CHOICES}, got {choice!r}")
+    if choice != "auto":
+        if not release.has(choice):
+            raise ConfigError(f"--depth-config {choice}: {release.dir} has no {choice} config")
+        return choice
+    return next((c for c in (EVAL_DEPTH_CONFIG, DEPTH_CONFIG) if release.has(c)), None)
+
+
+def _depth_of(depth: DepthStore | None, image: str):
+    """(DepthMap, "") or (None, why there is none)."""
+    if depth is None:
+        return None, "no depth: the release has no depth config (imported without --depth), so no metric scale"
+    if image not in depth:
+        return None, f"no depth map for image {image} in {depth.where}, so no metric scale"
+    return depth.get(image), ""
+
+
+def evaluate_pair(matcher, rec: PairRecord, images_root, depth: DepthStore | None, method: str, pose_mode: str,
                   scale_method: str, threshold_px: float) -> dict:
-    """One pair end to end; never raises for a failing matcher (the row carries the error)."""
+    """One pair end to end; never raises for a failing matcher (the row carries the error) nor
+    for missing depth (the row is scored without metric scale)."""
     base = {"pose_mode": pose_mode, "scale_method": scale_method}
     im1 = load_image(images_root, rec.image1, expected=rec.size1)
     im2 = load_image(images_root, rec.image2, expected=rec.size2)
-    d1, d2 = depth.get(rec.image1), depth.get(rec.image2)
+    (d1, why1), (d2, why2) = _depth_of(depth, rec.image1), _depth_of(depth, rec.image2)
+    unscored = why1 or why2
     t0 = time.perf_counter()
     try:
         if getattr(matcher, "needs_pair", False):
@@ -55,7 +87,9 @@ def evaluate_pair(matcher, rec: PairRecord, images_root, depth: DepthStore, meth
     t0 = time.perf_counter()
     pose = estimate_relative_pose(m.kpts1, m.kpts2, rec.K1, rec.K2, mode=pose_mode, threshold_px=threshold_px)
     scale, err = math.nan, ""
-    if pose:
+    if pose and unscored:
+        pass  # a direction only: scored below without metric scale
+    elif pose:
         k1 = keypoints_to_depth(m.kpts1, rec.size1, d1.depth.shape)
         k2 = keypoints_to_depth(m.kpts2, rec.size2, d2.depth.shape)
         scale = recover_metric_scale(k1, k2, d1.depth, d2.depth, d1.K, d2.K, pose.R, pose.t,
@@ -67,14 +101,17 @@ def evaluate_pair(matcher, rec: PairRecord, images_root, depth: DepthStore, meth
     pose_ms = 1e3 * (time.perf_counter() - t0)
     out = row(method, rec, time_ms=match_ms, match_ms=match_ms, pose_ms=pose_ms, n_matches=len(m.kpts1),
                n_inliers=int(pose.n_inliers), scale=scale, error=err, **base)
-    if pose and math.isfinite(scale):
+    if pose and unscored:
+        out.update(score_pose(rec, pose.R, pose.t, unscored=unscored))
+    elif pose and math.isfinite(scale):
         out.update(score_pose(rec, pose.R, scale * pose.t))
     return out
 
 
 def main(release, images_root, method, out, boxes=None, workers: int = 1, *, matcher_conf: dict | None = None,
          pose_mode: str = "paper", scale_method: str = "paper", threshold_px: float = 0.5, name: str | None = None,
-         split: str | None = None, limit: int | None = None, overwrite: bool = False) -> Path:
+         split: str | None = None, limit: int | None = None, overwrite: bool = False,
+         depth_config: str = "auto") -> Path:
     """Evaluate `method` (a registered name, `module:callable` or a matcher object) on a release.
 
     Writes the SPEC §6 rows (plus `match_ms`, `pose_ms`, `scale`, `R_est`, `t_est`,
@@ -96,7 +133,11 @@ def main(release, images_root, method, out, boxes=None, workers: int = 1, *, mat
     records = read_records(rel, boxes=boxes, split=split, with_labels=bool(getattr(first, "needs_pair", False)))
     if limit:
         records = records[:int(limit)]
-    depth = rel.depth()
+    dconf = depth_config_of(rel, depth_config)
+    if dconf is None and getattr(first, "needs_pair", False):
+        raise ConfigError(f"matcher {label!r} needs the release's depth and label maps; {rel.dir} has no depth "
+                          "(imported without --depth)")
+    depth = rel.depth(dconf) if dconf is not None else None
     # one matcher per worker thread (OpenCV / torch objects are not guaranteed thread-safe); the first
     # thread reuses the matcher built above
     local = threading.local()
@@ -124,6 +165,7 @@ def main(release, images_root, method, out, boxes=None, workers: int = 1, *, mat
             "scale_method": scale_method,
             "threshold_px": float(threshold_px),
             "matcher_conf": {k: str(v) for k, v in sorted(conf.items())},
+            "depth_config": dconf,
         },
     )
     return run_rows(records, compute, Path(out), header, workers, overwrite, desc=f"eval {label}")
@@ -182,6 +224,13 @@ def configure_cli(parser: argparse.ArgumentParser) -> None:
         default=0.5,
         help="MAGSAC++ threshold in pixels (default 0.5)",
     )
+    parser.add_argument(
+        "--depth-config",
+        choices=DEPTH_CHOICES,
+        default="auto",
+        help="depth for the metric scale: auto (eval_depth, the native maps, when the release has it, else depth), "
+        "eval_depth or depth",
+    )
     parser.add_argument("--limit", type=arg_int(1), help="only the first N pairs (smoke tests)")
     parser.add_argument(
         "--overwrite", action="store_true", help="discard previous results / an unfinished run at --out"
@@ -220,15 +269,27 @@ def run_cli(args: argparse.Namespace) -> int:
                 split=args.split,
                 limit=args.limit,
                 overwrite=args.overwrite,
+                depth_config=args.depth_config,
             )
     except ValueError as e:
         if isinstance(e, InputDataError):
             raise
         raise InputDataError(str(e)) from None
-    tab = pq.read_table(path, columns=["success", "box"]).to_pandas()
-    rate = 100 * tab.groupby("box")["success"].mean().mean() if len(tab) else float("nan")
-    print(f"{path}: {len(tab)} pairs, success {rate:.1f} % (mean over {tab['box'].nunique()} boxes)")
+    print(summary_line(path))
     return 0
+
+
+def summary_line(path: Path) -> str:
+    """One line on a results file: success (mean over boxes), or why there is none."""
+    tab = pq.read_table(path).to_pandas()
+    scored = tab[tab.success.notna()]
+    if len(scored):
+        rate = 100 * scored.groupby("box")["success"].apply(lambda s: s.astype(float).mean()).mean()
+        return f"{path}: {len(tab)} pairs, success {rate:.1f} % (mean over {scored['box'].nunique()} boxes)"
+    r5 = 100 * tab.groupby("box")["rot_err_deg"].apply(lambda r: (r < 5).mean()).mean() if len(tab) else math.nan
+    why = tab.unscored_reason[tab.unscored_reason.fillna("") != ""]
+    return (f"{path}: {len(tab)} pairs, no success rate ({why.iloc[0] if len(why) else 'no pair scored'}); "
+            f"rotation < 5°: {r5:.1f} % (mean over {tab['box'].nunique()} boxes)")
 
 
 if __name__ == "__main__":
