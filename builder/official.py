@@ -352,6 +352,11 @@ def box_keys(keys, boxes, box_map: dict | None = None) -> BoxKeys:
                 if not zero and all(i + 1 in by_id for i in ids.values()):
                     notes.append("no key is 0 and none is the last id, so 1-based and 0-based ids both fit: "
                                  "1-based assumed")
+            else:
+                bad = sorted(k for k, i in ids.items() if i not in by_id)
+                raise InputDataError(f"box key(s) {bad[:5]}: read as {'0' if zero else '1'}-based box ids, box "
+                                     f"{ids[bad[0]]} is not in the box set (ids {min(by_id)}..{max(by_id)}); pass "
+                                     "--boxes with a boxes.json that defines it, or --box-map")
     if result is None:
         raise InputDataError(
             f"box keys {keys[:6]}{' …' if len(keys) > 6 else ''}: not one of the forms read here (box ids such as "

@@ -244,10 +244,12 @@ def write_test_release(
     split: str = "test",
     version: str = "0.0.0-handmade",
     boxes=None,
+    eval_depth: list[dict] | None = None,
 ) -> Path:
     """A release from hand-made rows (dicts of the release columns) through the real writer, so
     it passes the verification gate like a built one. `images` defaults to one row per image
-    of the pairs (K from the pairs, no pose); `boxes` to the paper boxes the rows use."""
+    of the pairs (K from the pairs, no pose); `boxes` to the paper boxes the rows use;
+    `eval_depth` rows (the depth columns) make the optional native-depth config."""
     if images is None:
         seen: dict[str, dict] = {}
         for r in pairs:
@@ -279,6 +281,9 @@ def write_test_release(
     }
     if depth is not None:
         tables[schema.DEPTH_CONFIG] = pa.Table.from_pylist(depth, schema=schema.arrow_schema("depth"))
+    if eval_depth is not None:
+        tables[schema.EVAL_DEPTH_CONFIG] = pa.Table.from_pylist(
+            eval_depth, schema=schema.arrow_schema(schema.EVAL_DEPTH_CONFIG))
     scenes = sorted({r["scene"] for r in pairs})
     with output_lock(out, overwrite=True):
         return write_release(

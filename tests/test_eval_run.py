@@ -3,12 +3,15 @@ import json
 import math
 
 import numpy as np
+import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+import torch
 from PIL import Image
 
-from rubik_dataset.errors import RubikError
+from rubik_dataset.builder.depth.maps import resize_depth, working_intrinsics
+from rubik_dataset.errors import ConfigError, RubikError
 from rubik_dataset.evaluation import predictions, results, run
 from rubik_dataset.schema import encode_depth, encode_labels_png, make_pair_id
 from rubik_dataset.testing import covisible_labels, relative_motion, street_problem, write_test_release
@@ -195,3 +198,156 @@ def test_sift_end_to_end_on_the_embedded_world_release(release_dir, world_root, 
     assert not df.error.str.startswith("match:").any()
     rep = report.main([out], tmp_path / "report", n_boot=50)
     assert (rep / "table_main.csv").exists()
+
+
+# --------------------------------------------------------------------------- the authors' protocol, end to end
+def _authors_pose_and_scale(kpts1, kpts2, K1, K2, depth1, depth2):
+    """The authors' eval.py steps in float64, written from their code independently of ours:
+    estimate_pose_essential (LoFTR's normalisation, MAGSAC++), backproject_to_3D at the rounded
+    pixel of the 1600×900 map, least_squares on the Huber values from scale 1."""
+    import cv2
+    from scipy.optimize import least_squares
+
+    k1 = (kpts1 - K1[[0, 1], [2, 2]][None]) / K1[[0, 1], [0, 1]][None]
+    k2 = (kpts2 - K2[[0, 1], [2, 2]][None]) / K2[[0, 1], [0, 1]][None]
+    thr = 0.5 / np.mean([K1[0, 0], K2[1, 1], K1[0, 0], K2[1, 1]])
+    E, mask = cv2.findEssentialMat(k1, k2, np.eye(3), threshold=thr, prob=0.99999, method=cv2.USAC_MAGSAC)
+    best, ret = 0, None
+    for _E in np.split(E, len(E) / 3):
+        n, R, t, _ = cv2.recoverPose(_E, k1, k2, np.eye(3), 1e9, mask=mask)
+        if n > best:
+            ret, best = (R, t[:, 0]), n
+    R, t = ret
+    t = t / np.linalg.norm(t)
+
+    def backproject(uv, depth, K):
+        h = np.hstack((uv, np.ones((len(uv), 1)))).round().astype(int)
+        h = np.clip(h, a_min=(0, 0, 1), a_max=(1599, 899, 1))
+        return depth[h[:, 1], h[:, 0]][:, None] * (np.linalg.inv(K) @ h.T).T
+
+    X1, X2 = backproject(kpts1, depth1, K1), backproject(kpts2, depth2, K2)
+
+    def cost(s):
+        r = np.linalg.norm((R @ X1.T).T + s * t - X2, axis=1)
+        return np.where(r <= 1.0, 0.5 * r ** 2, 1.0 * (r - 0.5))
+
+    return R, least_squares(cost, 1, bounds=(0, np.inf)).x[0] * t
+
+
+class _Fixed:
+    """A matcher returning given matches per pair (the same matches for our evaluator and the transcription)."""
+
+    name = "fixed"
+    needs_pair = True
+
+    def __init__(self, matches):
+        self.matches = matches
+
+    def match(self, image1, image2, pair=None):
+        return self.matches[pair.record.pair_id]
+
+
+@pytest.fixture(scope="module")
+def native_pairs(tmp_path_factory):
+    """3 pairs of 1600×900 images over a ray-cast street, exact float64 depth at 1600×900 (the authors'
+    UniDepth maps' size), noisy matches with outliers."""
+    import cv2
+
+    root = tmp_path_factory.mktemp("native")
+    rng = np.random.default_rng(1)
+    out = []
+    for i, (yaw, t) in enumerate([(4, (0.4, 0.0, 2.0)), (-9, (-1.2, 0.05, 5.0)), (14, (0.8, 0.0, 1.2))]):
+        T = relative_motion(yaw, t)
+        p = street_problem(1500, noise_px=0.7, outliers=0.25, seed=10 + i, T=T, size=(1600, 900),
+                           depth_size=(1600, 900))
+        names = [f"sweeps/CAM_FRONT/n0__CAM_FRONT__{100 * i + k}.jpg" for k in (1, 2)]
+        for n in names:
+            (root / n).parent.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(root / n), rng.integers(0, 255, (900, 1600, 3), dtype=np.uint8))
+        out.append((names, p))
+    return root, out
+
+
+def _native_release(path, native_pairs, dtype):
+    root, items = native_pairs
+    pairs, depth, evald = [], [], []
+    for i, (names, p) in enumerate(items):
+        for n, d in zip(names, (p.depth1, p.depth2)):
+            evald.append({"image": n, "depth": encode_depth(d, dtype), "depth_width": 1600, "depth_height": 900,
+                          "K_depth": p.K1.tolist(), "provider": f"exact:{dtype}"})
+            small = resize_depth(torch.from_numpy(d.astype(np.float32)), (400, 225)).numpy()  # as a build
+            depth.append({"image": n, "depth": encode_depth(small), "depth_width": 400, "depth_height": 225,
+                          "K_depth": working_intrinsics(p.K1, (1600, 900), (400, 225)).tolist(),
+                          "provider": "exact-400x225"})
+        pairs.append({
+            "pair_id": make_pair_id(*names), "split": "test", "scene": "s0", "image1": names[0], "image2": names[1],
+            "channel1": "CAM_FRONT", "channel2": "CAM_FRONT", "timestamp1": i, "timestamp2": i + 1,
+            "width1": 1600, "height1": 900, "width2": 1600, "height2": 900, "K1": p.K1.tolist(), "K2": p.K2.tolist(),
+            "cam1_from_world": None, "cam2_from_world": None, "cam2_from_cam1": p.T.tolist(), "overlap_pct": None,
+            "scale_ratio": None, "viewpoint_deg": None, "overlap_bin": 3, "scale_bin": 0, "angle_bin": 0, "box": 1,
+            "covis1": None, "covis2": None, "label_width": None, "label_height": None})
+    return write_test_release(path, pairs, depth, eval_depth=evald)
+
+
+@pytest.mark.parametrize("dtype, tol_m", [("float16", 1e-3), ("float32", 1e-6)])
+def test_paper_protocol_reproduces_the_authors_code_at_native_depth(native_pairs, tmp_path, dtype, tol_m):
+    root, items = native_pairs
+    release = _native_release(tmp_path / "rel", native_pairs, dtype)
+    matches = {make_pair_id(*names): (p.kpts1, p.kpts2) for names, p in items}
+    df = pq.read_table(run.main(release, root, _Fixed(matches), tmp_path / "r.parquet")).to_pandas()
+    assert (df.pose_mode == "paper").all() and (df.scale_method == "paper").all()
+    for names, p in items:
+        R, t = _authors_pose_and_scale(p.kpts1, p.kpts2, p.K1, p.K2, p.depth1.astype(np.float64),
+                                       p.depth2.astype(np.float64))
+        r = df.set_index("pair_id").loc[make_pair_id(*names)]
+        np.testing.assert_allclose(np.reshape(r.R_est, (3, 3)), R, atol=1e-12)
+        assert np.linalg.norm(np.asarray(r.t_est) - t) < tol_m, (dtype, np.asarray(r.t_est) - t)
+    # the working-resolution depth alone (what a release without eval_depth has) is further off
+    df2 = pq.read_table(run.main(release, root, _Fixed(matches), tmp_path / "d.parquet",
+                                 depth_config="depth")).to_pandas()
+    assert (df2.scale != df.scale).any()
+
+
+# --------------------------------------------------------------------------- releases without depth
+def _exact_matches(pairs):
+    out = {}
+    for (yaw, t), r in zip(MOTIONS, pairs):
+        p = street_problem(300, noise_px=0.3, T=relative_motion(yaw, t), size=SIZE, depth_size=DSIZE, seed=3)
+        out[r["pair_id"]] = (p.kpts1, p.kpts2)
+    return out
+
+
+def test_a_release_without_depth_is_scored_without_metric_scale(mini_release, tmp_path):
+    from rubik_dataset.evaluation import report
+
+    release, images, pairs = mini_release
+    nod = write_test_release(tmp_path / "nod", pairs)  # no depth config, like an import without --depth
+    out = run.main(nod, images, _Fixed(_exact_matches(pairs)), tmp_path / "nod.parquet")
+    df = pq.read_table(out).to_pandas()
+    assert len(df) == 4 and (df.error == "").all()
+    assert (df.rot_err_deg < 0.2).all() and (df.trans_err_deg < 1.0).all()
+    assert df.trans_err_m.isna().all() and df.success.isna().all() and df.scale.isna().all()
+    assert df.unscored_reason.str.startswith("no depth: the release has no depth config").all()
+    assert "no success rate" in run.summary_line(out) and "rotation < 5°: 100.0 %" in run.summary_line(out)
+    rep = report.main([out], tmp_path / "rep", n_boot=20, figures=False)
+    md = (rep / "report.md").read_text()
+    assert "fixed: no success rate and no metric-translation metrics" in md and "no depth" in md
+    auc = pd.read_csv(rep / "table_auc.csv").iloc[0]
+    assert auc["rot_auc@5deg"] > 95 and auc["auc@20deg"] > 90 and np.isnan(auc["auc@2m"])
+    main = pd.read_csv(rep / "table_main.csv").iloc[0]
+    assert np.isnan(main.success_pct) and main.n_unscored == 4 and main.n_boxes == 2
+    # the oracle needs depth: refused up front instead of failing every pair
+    with pytest.raises(ConfigError, match="needs the release's depth"):
+        run.main(nod, images, "oracle", tmp_path / "o.parquet")
+
+
+def test_one_image_without_depth_does_not_stop_the_run(mini_release, tmp_path):
+    release, images, pairs = mini_release
+    depth = pq.read_table(release / "data" / "depth").to_pylist()
+    missing = pairs[1]["image2"]
+    part = write_test_release(tmp_path / "part", pairs, [d for d in depth if d["image"] != missing])
+    df = pq.read_table(run.main(part, images, _Fixed(_exact_matches(pairs)), tmp_path / "p.parquet")).to_pandas()
+    df = df.set_index("pair_id")
+    assert len(df) == 4 and df.success.notna().sum() == 3 and df.success.dropna().astype(bool).all()
+    row = df.loc[pairs[1]["pair_id"]]
+    assert pd.isna(row.success) and np.isfinite(row.rot_err_deg) and missing in row.unscored_reason

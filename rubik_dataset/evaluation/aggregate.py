@@ -148,7 +148,7 @@ def main_table(df: pd.DataFrame) -> pd.DataFrame:
     """The paper's Table 'Benchmark Results': method, avg_rank, success_pct, median_time_ms (+ coverage)."""
     s = per_box(df)
     out = pd.DataFrame({"avg_rank": average_rank(s), "success_pct": whole(s), "median_time_ms": median_time(df),
-                        "n_boxes": s.notna().sum(axis=1), "n_pairs": df.groupby("method").size(),
+                        "n_boxes": df.groupby("method")["box"].nunique(), "n_pairs": df.groupby("method").size(),
                         "n_failed": df.groupby("method")["rot_err_deg"].apply(lambda x: int(np.isinf(x).sum())),
                         "n_unscored": df.groupby("method")["success"].apply(lambda x: int(x.isna().sum()))})
     out.index.name = "method"

@@ -136,7 +136,8 @@ class ORBMatcher:
 # --------------------------------------------------------------------------- oracle
 @dataclass
 class PairContext:
-    """What a `needs_pair` matcher receives: the release record and its depth maps."""
+    """What a `needs_pair` matcher receives: the release record and its depth maps (None when the
+    release has no depth for the image)."""
 
     record: object        # evaluation.data.PairRecord
     depth1: object        # evaluation.data.DepthMap
@@ -184,6 +185,7 @@ class OracleMatcher:
 
     name = "oracle"
     needs_pair = True
+    needs_depth = True  # `rubik eval` refuses to run it on a release without depth
 
     def __init__(self, n_matches: int = 1000, noise_px: float = 0.0, outliers: float = 0.0, seed: int = 0):
         if not 0 <= outliers < 1:

@@ -183,6 +183,7 @@ def run_rows(
         return out
     mode = "a" if jpath.exists() else "w"
     n_ok = sum(1 for r in records if done.get(r.pair_id, {}).get("success"))
+    n_scored = sum(1 for r in records if done.get(r.pair_id, {}).get("success") is not None)
     n_done = sum(1 for r in records if r.pair_id in done)
     with (
         open(jpath, mode) as journal,
@@ -193,15 +194,16 @@ def run_rows(
         lock = threading.Lock()
 
         def record(r):
-            nonlocal n_ok, n_done
+            nonlocal n_ok, n_done, n_scored
             with lock:
                 journal.write(json.dumps(r) + "\n")
                 journal.flush()
                 done[r["pair_id"]] = r
                 n_done += 1
                 n_ok += bool(r["success"])
+                n_scored += r["success"] is not None  # None: no metric scale (no depth)
                 bar.update(1)
-                bar.set_postfix(success=f"{100 * n_ok / max(n_done, 1):.1f}%")
+                bar.set_postfix(success=f"{100 * n_ok / n_scored:.1f}%" if n_scored else "n/a (no depth)")
 
         if workers <= 1:
             for rec in todo:

@@ -134,7 +134,7 @@ def main(release, images_root, method, out, boxes=None, workers: int = 1, *, mat
     if limit:
         records = records[:int(limit)]
     dconf = depth_config_of(rel, depth_config)
-    if dconf is None and getattr(first, "needs_pair", False):
+    if dconf is None and getattr(first, "needs_depth", False):
         raise ConfigError(f"matcher {label!r} needs the release's depth and label maps; {rel.dir} has no depth "
                           "(imported without --depth)")
     depth = rel.depth(dconf) if dconf is not None else None

@@ -28,15 +28,18 @@ import math
 
 import numpy as np
 
-from rubik_dataset.geometry import scale_pixels
-
 SCALE_METHODS = ("paper", "huber", "ransac")
 
 
 def keypoints_to_depth(kpts, image_size: tuple[int, int], depth_shape: tuple[int, int]) -> np.ndarray:
-    """Original-image pixels -> pixel coordinates of a depth map of shape (H_d, W_d) (SPEC §1)."""
+    """Original-image pixels -> pixel coordinates of a depth map of shape (H_d, W_d) (SPEC §1:
+    u -> s (u + 0.5) - 0.5). A map at the image's own size gets the keypoints unchanged (what the
+    authors' code samples their native maps at)."""
     (w, h), (hd, wd) = image_size, depth_shape
-    return np.asarray(scale_pixels(np.asarray(kpts, dtype=np.float64).reshape(-1, 2), wd / w, hd / h))
+    k = np.asarray(kpts, dtype=np.float64).reshape(-1, 2)
+    if (wd, hd) == (w, h):
+        return k.copy()
+    return np.array([wd / w, hd / h]) * (k + 0.5) - 0.5
 
 
 def sample_depth_nearest(depth: np.ndarray, uv: np.ndarray):
