@@ -4,8 +4,9 @@
    mask-fixed `normalized` twin) vs pixel-scale coordinates (`pixel` mode).
 2. Bias of the metric-scale estimators on exact depth: the authors' least_squares
    on Huber values (`paper`) vs the exact Huber fit (`huber`) vs 1-D RANSAC (`ransac`).
-3. Time per pair of pose + scale next to the SIFT matcher on a 1600×900 pair,
-   measured in the same run.
+3. Time per pair of pose + scale at 2,000 matches in every mode (native 1600×900 depth, the
+   evaluator's eval_depth, and 400×225), next to the SIFT matcher on a 1600×900 pair and
+   OpenCV's recoverPose next to the vectorised one, measured in the same run.
 
     python benchmarks/bench_pose.py [--trials 40]
 """
@@ -19,7 +20,7 @@ import numpy as np
 
 from rubik_dataset.evaluation.matchers import SIFTMatcher
 from rubik_dataset.evaluation.metrics import error_auc, pose_errors
-from rubik_dataset.evaluation.pose import estimate_relative_pose
+from rubik_dataset.evaluation.pose import estimate_relative_pose, normalize_points, recover_pose
 from rubik_dataset.evaluation.scale import keypoints_to_depth, recover_metric_scale
 from rubik_dataset.testing import random_problem, relative_motion, street_problem
 
@@ -84,8 +85,10 @@ def bench_scale(trials: int):
                       f"{np.percentile(np.abs(e), 90):8.2f} {np.median(ms):6.2f}")
 
 
-def bench_time():
-    print("\n## 3. time per pair (1600×900, one thread): matcher vs pose + scale")
+def bench_time(repeats: int = 5, n_matches: int = 2000):
+    print(f"\n## 3. time per pair at {n_matches} matches (1600×900, one thread): pose + scale next to matching")
+    print("street scene, 0.5 px noise, 20 % outliers; depth at native 1600×900 (eval_depth) and 400×225 (depth);")
+    print(f"medians over the calls of each of {repeats} interleaved rounds, ranges over the rounds")
     rng = np.random.default_rng(0)
     base = cv2.GaussianBlur(rng.uniform(0, 255, (900, 1600)).astype(np.float32), (0, 0), 2.5)
     for _ in range(400):
@@ -95,37 +98,67 @@ def bench_time():
     H = np.array([[1.03, 0.02, 8.0], [-0.01, 1.02, -5.0], [1e-5, 1e-5, 1.0]])
     im2 = cv2.warpPerspective(im1, H, (1600, 900))
     m = SIFTMatcher()
-    p = street_problem(10, seed=0)
-    t_match, t_pose, t_scale, n = [], [], [], 0
-    for _ in range(5):
+    q = street_problem(n_matches, noise_px=0.5, outliers=0.2, seed=3, depth_size=(1600, 900))
+    qs = street_problem(n_matches, noise_px=0.5, outliers=0.2, seed=3)  # the same matches, 400×225 depth
+    runs = [("paper", "paper", q), ("paper", "paper", qs), ("normalized", "paper", q), ("pixel", "paper", q),
+            ("pixel", "huber", q), ("pixel", "ransac", q), ("fundamental", "paper", q)]
+    times = {k: [] for k in ["match", "cv_recover", "our_recover"] + [(a, b, id(c)) for a, b, c in runs]}
+    n_sift = 0
+    for _ in range(repeats):
         t0 = time.perf_counter()
-        out = m.match(im1, im2)
-        t_match.append(1e3 * (time.perf_counter() - t0))
-        n = len(out.kpts1)
-    q = street_problem(min(n, 2000) or 1000, noise_px=0.5, outliers=0.2, seed=3)  # same number of matches
-    for _ in range(5):
-        t0 = time.perf_counter()
-        r = estimate_relative_pose(q.kpts1, q.kpts2, q.K1, q.K2, mode="paper")
-        t1 = time.perf_counter()
-        k1 = keypoints_to_depth(q.kpts1, q.size, q.depth1.shape)
-        k2 = keypoints_to_depth(q.kpts2, q.size, q.depth2.shape)
-        recover_metric_scale(k1, k2, q.depth1, q.depth2, q.K_depth1, q.K_depth2, r.R, r.t, method="paper")
-        t2 = time.perf_counter()
-        t_pose.append(1e3 * (t1 - t0))
-        t_scale.append(1e3 * (t2 - t1))
-    del p
-    tm, tp, ts = np.median(t_match), np.median(t_pose), np.median(t_scale)
-    print(f"SIFT matching ({n} matches): {tm:8.1f} ms  (baseline)")
-    print(f"pose (paper mode, {len(q.kpts1)} matches): {tp:8.1f} ms  = {tp / tm:.2f}× matching")
-    print(f"scale (paper method):        {ts:8.1f} ms  = {ts / tm:.2f}× matching")
+        n_sift = len(m.match(im1, im2).kpts1)
+        times["match"].append(1e3 * (time.perf_counter() - t0))
+        for mode, scale, p in runs:
+            ms = []
+            for _ in range(3):
+                t0 = time.perf_counter()
+                r = estimate_relative_pose(p.kpts1, p.kpts2, p.K1, p.K2, mode=mode)
+                t1 = time.perf_counter()
+                k1 = keypoints_to_depth(p.kpts1, p.size, p.depth1.shape)
+                k2 = keypoints_to_depth(p.kpts2, p.size, p.depth2.shape)
+                recover_metric_scale(k1, k2, p.depth1, p.depth2, p.K_depth1, p.K_depth2, r.R, r.t, method=scale,
+                                     inliers=r.inliers)
+                ms.append((1e3 * (t1 - t0), 1e3 * (time.perf_counter() - t1)))
+            times[(mode, scale, id(p))].append(np.median(np.asarray(ms), 0))
+        n1, n2 = normalize_points(q.kpts1, q.K1), normalize_points(q.kpts2, q.K2)
+        E, mask = cv2.findEssentialMat(n1, n2, np.eye(3), method=cv2.USAC_MAGSAC, prob=0.99999,
+                                       threshold=0.5 / q.K1[0, 0])
+        for key, fn in (("cv_recover", lambda: cv2.recoverPose(E, n1, n2, np.eye(3), mask=mask.copy())),
+                        ("our_recover", lambda: recover_pose(E, n1, n2, np.eye(3), mask))):
+            ms = []
+            for _ in range(5):
+                t0 = time.perf_counter()
+                fn()
+                ms.append(1e3 * (time.perf_counter() - t0))
+            times[key].append(np.median(ms))
+
+    def rng_(v):
+        return f"{min(v):7.1f}-{max(v):<7.1f}"
+
+    tm = times["match"]
+    print(f"SIFT matching ({n_sift} matches), the baseline: {rng_(tm)} ms")
+    print(f"{'pose mode':>11} {'scale':>7} {'depth':>9} {'pose ms':>15} {'scale ms':>15} {'total ms':>15} "
+          f"{'× matching':>12}")
+    for mode, scale, p in runs:
+        v = np.asarray(times[(mode, scale, id(p))])
+        tot = v.sum(1)
+        frac = tot / np.asarray(tm)
+        depth = f"{p.depth1.shape[1]}×{p.depth1.shape[0]}"
+        print(f"{mode:>11} {scale:>7} {depth:>9} {rng_(v[:, 0])} {rng_(v[:, 1])} {rng_(tot)} "
+              f"{frac.min():5.3f}-{frac.max():.3f}")
+    a, b = np.asarray(times["cv_recover"]), np.asarray(times["our_recover"])
+    print(f"recoverPose of one candidate: OpenCV {rng_(a)} ms, ours (vectorised, same output) {rng_(b)} ms "
+          f"({(a / b).min():.1f}-{(a / b).max():.1f}× faster)")
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", type=int, default=30, help="synthetic problems per setting")
+    ap.add_argument("--only-time", action="store_true", help="section 3 only")
     args = ap.parse_args()
-    bench_modes(args.trials)
-    bench_scale(args.trials)
+    if not args.only_time:
+        bench_modes(args.trials)
+        bench_scale(args.trials)
     bench_time()
 
 

@@ -27,6 +27,7 @@ import ast
 import json
 import re
 from dataclasses import dataclass, field
+from itertools import chain
 from pathlib import Path
 
 import numpy as np
@@ -74,10 +75,30 @@ def _no_duplicates(pairs):
     return out
 
 
+def _n_keys(data) -> int:
+    """Keys of the parsed file's objects: boxes, scenes, pairs and the entries' fields."""
+    n = len(data) if isinstance(data, dict) else 0
+    for scenes in (data.values() if isinstance(data, dict) else ()):
+        if isinstance(scenes, dict):
+            n += len(scenes)
+            for pairs in scenes.values():
+                if isinstance(pairs, dict):
+                    n += len(pairs) + sum(len(e) for e in pairs.values() if isinstance(e, dict))
+    return n
+
+
 def read_official(json_path) -> dict:
+    """The file as nested dicts. A key repeated inside one object (JSON lets it through, Python
+    keeps the last) is an error: the `":` of the text (one per key in this format) are counted
+    against the parsed keys, and a file where they differ is parsed again key by key to name
+    the duplicates (a key containing `":` takes that slower path too)."""
     path = Path(json_path)
     try:
-        return json.loads(path.read_text(), object_pairs_hook=_no_duplicates)
+        text = path.read_text()
+        data = json.loads(text)
+        if text.count('":') != _n_keys(data):
+            json.loads(text, object_pairs_hook=_no_duplicates)
+        return data
     except FileNotFoundError:
         raise InputDataError(f"{path} not found: pass the authors' rubik.json") from None
     except json.JSONDecodeError as e:
@@ -132,16 +153,19 @@ def _matrix(value, shapes: tuple[tuple[int, int], ...], what: str, where: str) -
 
 
 def _stack(values: list, shapes, what: str, where) -> np.ndarray:
-    """All matrices of one field as one array; a ragged or malformed one is found and named."""
-    try:
-        a = np.asarray(values, dtype=np.float64)
-        if a.ndim == 3 and a.shape[1:] in shapes:
-            return a
-    except (TypeError, ValueError):
-        pass
-    for i, v in enumerate(values):  # slow path: only to name the culprit (or mixed shapes)
+    """All matrices of one field as one (N, r, c) array (rel_pose: 3×4 rows completed later); a
+    ragged or malformed one is found and named."""
+    rows = {len(m) if isinstance(m, list) else -1 for m in values}
+    for r, c in shapes:
+        if rows == {r} and all(isinstance(row, list) and len(row) == c for m in values for row in m):
+            try:  # ~2× faster than np.asarray on nested lists
+                flat = chain.from_iterable(chain.from_iterable(values))
+                return np.fromiter(flat, np.float64, count=len(values) * r * c).reshape(len(values), r, c)
+            except (TypeError, ValueError):
+                break
+    for i, v in enumerate(values):  # slow path: name the culprit, or mixed valid shapes (3×4 and 4×4)
         _matrix(v, shapes, what, where(i))
-    return [np.asarray(v, dtype=np.float64) for v in values]  # mixed but valid shapes (rel_pose 3×4 and 4×4)
+    return [np.asarray(v, dtype=np.float64) for v in values]
 
 
 def _first_bad(mask: np.ndarray) -> int | None:
@@ -212,8 +236,10 @@ def parse_official(data, source: str = "rubik.json", rotation_tol: float = ROTAT
                 rp.append(entry["rel_pose"])
     out = OfficialPairs(box_key, scene_l, key_l, [], [], np.zeros((0, 3, 3)), np.zeros((0, 3, 3)),
                         np.zeros((0, 4, 4)), source=source)
+    match = _KEY.fullmatch
     for i, key in enumerate(key_l):
-        a, b = parse_pair_key(key, out.where(i))
+        m = match(key)
+        a, b = (m.group(2), m.group(4)) if m is not None else parse_pair_key(key, out.where(i))
         n1.append(a)
         n2.append(b)
     out.name1, out.name2 = n1, n2

@@ -128,6 +128,11 @@ def test_workers_give_the_same_rows(mini_release, tmp_path):
     b = pq.read_table(run.main(release, images, "oracle", tmp_path / "b.parquet", workers=2)).to_pandas()
     assert list(a.pair_id) == list(b.pair_id)
     np.testing.assert_allclose(a.rot_err_deg, b.rot_err_deg)
+    # scoring in background threads while the next pairs are matched: the same rows, in the same order
+    c = pq.read_table(run.main(release, images, "oracle", tmp_path / "c.parquet", scoring_threads=2)).to_pandas()
+    assert list(a.pair_id) == list(c.pair_id)
+    for col in ("rot_err_deg", "trans_err_m", "scale", "n_inliers"):
+        np.testing.assert_array_equal(a[col], c[col])
 
 
 def test_predictions(mini_release, tmp_path):

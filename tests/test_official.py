@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -333,7 +334,7 @@ def test_an_interrupted_depth_import_resumes(release_dir, world_root, unidepths,
     good = bad.read_bytes()
     bad.write_bytes(b"not a numpy file")  # a torn copy: the import stops there
     kw = dict(depth=src, resolution=(80, 45), work_dir=tmp_path / "work", progress=False)
-    with pytest.raises(InputDataError, match=rf"{bad.name} .* is unreadable"):
+    with pytest.raises(InputDataError, match=rf"{re.escape(bad.name)} .* is unreadable"):
         import_official(js, world_root, tmp_path / "imp", **kw)
     done_before = len(list((tmp_path / "work").rglob("*.npz")))
     assert 0 < done_before < len(images)

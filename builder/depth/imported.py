@@ -125,6 +125,14 @@ def _working_maps(d: np.ndarray, info: ImageInfo, resolution):
     return D.numpy(), N.numpy(), Kw
 
 
+def _cached(folder: Path, cache: Path, info: ImageInfo, eval_dtype) -> tuple[bool, tuple[int, int]]:
+    """Whether the image's maps are in the cache, computed from its .npy as it is now."""
+    ident = tuple(int(x) for x in file_identity(npy_path(folder, info.filename)))
+    out = map_path(cache, info.filename)
+    ev = (cache / EVAL_DIR / info.filename).with_suffix(".npy")
+    return out.exists() and map_source(out) == ident and (eval_dtype is None or ev.exists()), ident
+
+
 def npy_unit(job) -> tuple[int, int]:
     """One unit (any worker): the maps of a batch of images from their .npy files; returns (images,
     how many were computed): cached ones whose source is unchanged are skipped."""
@@ -134,15 +142,17 @@ def npy_unit(job) -> tuple[int, int]:
     with torch.inference_mode():
         for info in infos:
             src = npy_path(folder, info.filename)
-            ident = tuple(int(x) for x in file_identity(src))
+            cached, ident = _cached(folder, cache, info, eval_dtype)
+            if cached:
+                continue
             out = map_path(cache, info.filename)
             ev = (cache / EVAL_DIR / info.filename).with_suffix(".npy")
-            if out.exists() and map_source(out) == ident and (eval_dtype is None or ev.exists()):
-                continue
             try:
                 d = np.load(src, allow_pickle=False)
             except (OSError, ValueError) as e:
-                raise InputDataError(f"{src} (depth of image {info.filename}) is unreadable ({e})") from None
+                why = "not a .npy array" if "pickled" in str(e) else str(e)
+                raise InputDataError(f"{src} (depth of image {info.filename}) is unreadable ({why}): replace it "
+                                     "and rerun; the maps already converted are kept") from None
             d = np.squeeze(d)
             if d.ndim != 2 or not np.issubdtype(d.dtype, np.number):
                 raise InputDataError(f"{src} (depth of image {info.filename}): expected an H×W metric depth map, "
@@ -169,10 +179,13 @@ def _npy_depth(folder: Path, images: list[ImageInfo], work_dir: Path, resolution
             "eval": eval_dtype if eval_depth else None, "format": IMPORT_FORMAT, "maps": FORMAT_VERSION}
     key = f"npy-{format_resolution(resolution)}-{config_key(conf, length=8)}"
     sd = StageDir(work_dir / "depth" / key, "depth-import", conf, refresh=refresh).open()
-    jobs = [(str(folder), str(sd.path), resolution, eval_dtype if eval_depth else None, images[a:a + UNIT_IMAGES])
-            for a in range(0, len(images), UNIT_IMAGES)]
+    ev = eval_dtype if eval_depth else None
+    todo = [i for i in images if not _cached(folder, sd.path, i, ev)[0]]  # a rerun dispatches only what is left
+    jobs = [(str(folder), str(sd.path), resolution, ev, todo[a:a + UNIT_IMAGES])
+            for a in range(0, len(todo), UNIT_IMAGES)]
     n_new = 0
-    with tqdm(total=len(images), desc=f"depth {folder.name}", unit="img", disable=not progress) as bar:
+    with tqdm(total=len(images), initial=len(images) - len(todo), desc=f"depth {folder.name}", unit="img",
+              disable=not progress) as bar:
         for n, computed in executor.map(npy_unit, jobs, stage="depth-import"):
             n_new += computed
             bar.update(n)

@@ -18,7 +18,8 @@ import json
 import math
 import os
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +33,7 @@ from rubik_dataset.evaluation.inputs import PairRecord
 from rubik_dataset.evaluation.metrics import is_success, pose_errors
 
 RESULTS_FORMAT = 1
+PENDING_ROWS = 4  # rows scored in the background that may wait before the producer blocks
 HEADER_KEY = b"rubik_eval"
 RESULT_SCHEMA = pa.schema([
     ("method", pa.string()), ("pair_id", pa.string()), ("box", pa.int32()),
@@ -206,8 +208,17 @@ def run_rows(
                 bar.set_postfix(success=f"{100 * n_ok / n_scored:.1f}%" if n_scored else "n/a (no depth)")
 
         if workers <= 1:
+            pending: deque[Future] = deque()  # `compute` may hand back a Future (scoring in the background)
             for rec in todo:
-                record(compute(rec))
+                r = compute(rec)
+                if isinstance(r, Future):
+                    pending.append(r)
+                    while pending and (pending[0].done() or len(pending) > PENDING_ROWS):
+                        record(pending.popleft().result())
+                else:
+                    record(r)
+            while pending:
+                record(pending.popleft().result())
         else:
             with ThreadPoolExecutor(max_workers=workers) as pool:  # OpenCV / torch release the GIL
                 for r in pool.map(compute, todo):

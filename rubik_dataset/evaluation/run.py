@@ -23,8 +23,11 @@ import argparse
 import math
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pyarrow.parquet as pq
 
 from rubik_dataset.boxes import parse_box_ids
@@ -63,15 +66,25 @@ def _depth_of(depth: DepthStore | None, image: str):
     return depth.get(image), ""
 
 
-def evaluate_pair(matcher, rec: PairRecord, images_root, depth: DepthStore | None, method: str, pose_mode: str,
-                  scale_method: str, threshold_px: float) -> dict:
-    """One pair end to end; never raises for a failing matcher (the row carries the error) nor
-    for missing depth (the row is scored without metric scale)."""
-    base = {"pose_mode": pose_mode, "scale_method": scale_method}
+@dataclass
+class Matched:
+    """A pair after matching, before scoring (what the scoring step needs)."""
+
+    rec: PairRecord
+    kpts1: np.ndarray
+    kpts2: np.ndarray
+    d1: object
+    d2: object
+    unscored: str
+    match_ms: float
+
+
+def match_pair(matcher, rec: PairRecord, images_root, depth: DepthStore | None, method: str, base: dict):
+    """Images and depth loaded, the matcher run (timed): a `Matched`, or the failure row of a matcher
+    that raised."""
     im1 = load_image(images_root, rec.image1, expected=rec.size1)
     im2 = load_image(images_root, rec.image2, expected=rec.size2)
     (d1, why1), (d2, why2) = _depth_of(depth, rec.image1), _depth_of(depth, rec.image2)
-    unscored = why1 or why2
     t0 = time.perf_counter()
     try:
         if getattr(matcher, "needs_pair", False):
@@ -82,40 +95,57 @@ def evaluate_pair(matcher, rec: PairRecord, images_root, depth: DepthStore | Non
     except Exception as e:  # a matcher bug or crash is a failure of that method on that pair
         ms = 1e3 * (time.perf_counter() - t0)
         return row(method, rec, time_ms=ms, match_ms=ms, error=f"match: {type(e).__name__}: {e}", **base)
-    match_ms = 1e3 * (time.perf_counter() - t0)
+    return Matched(rec, m.kpts1, m.kpts2, d1, d2, why1 or why2, 1e3 * (time.perf_counter() - t0))
 
+
+def score_pair(mp: Matched, method: str, pose_mode: str, scale_method: str, threshold_px: float,
+               base: dict) -> dict:
+    """Pose, metric scale (timed together: `pose_ms`) and errors of a matched pair."""
+    rec = mp.rec
     t0 = time.perf_counter()
-    pose = estimate_relative_pose(m.kpts1, m.kpts2, rec.K1, rec.K2, mode=pose_mode, threshold_px=threshold_px)
+    pose = estimate_relative_pose(mp.kpts1, mp.kpts2, rec.K1, rec.K2, mode=pose_mode, threshold_px=threshold_px)
     scale, err = math.nan, ""
-    if pose and unscored:
+    if pose and mp.unscored:
         pass  # a direction only: scored below without metric scale
     elif pose:
-        k1 = keypoints_to_depth(m.kpts1, rec.size1, d1.depth.shape)
-        k2 = keypoints_to_depth(m.kpts2, rec.size2, d2.depth.shape)
-        scale = recover_metric_scale(k1, k2, d1.depth, d2.depth, d1.K, d2.K, pose.R, pose.t,
+        k1 = keypoints_to_depth(mp.kpts1, rec.size1, mp.d1.depth.shape)
+        k2 = keypoints_to_depth(mp.kpts2, rec.size2, mp.d2.depth.shape)
+        scale = recover_metric_scale(k1, k2, mp.d1.depth, mp.d2.depth, mp.d1.K, mp.d2.K, pose.R, pose.t,
                                      method=scale_method, inliers=pose.inliers)
         if not math.isfinite(scale):
             err = "scale: no match with valid depth in both images"
     else:
         err = f"pose: {pose.reason}"
     pose_ms = 1e3 * (time.perf_counter() - t0)
-    out = row(method, rec, time_ms=match_ms, match_ms=match_ms, pose_ms=pose_ms, n_matches=len(m.kpts1),
-               n_inliers=int(pose.n_inliers), scale=scale, error=err, **base)
-    if pose and unscored:
-        out.update(score_pose(rec, pose.R, pose.t, unscored=unscored))
+    out = row(method, rec, time_ms=mp.match_ms, match_ms=mp.match_ms, pose_ms=pose_ms, n_matches=len(mp.kpts1),
+              n_inliers=int(pose.n_inliers), scale=scale, error=err, **base)
+    if pose and mp.unscored:
+        out.update(score_pose(rec, pose.R, pose.t, unscored=mp.unscored))
     elif pose and math.isfinite(scale):
         out.update(score_pose(rec, pose.R, scale * pose.t))
     return out
 
 
+def evaluate_pair(matcher, rec: PairRecord, images_root, depth: DepthStore | None, method: str, pose_mode: str,
+                  scale_method: str, threshold_px: float) -> dict:
+    """One pair end to end; never raises for a failing matcher (the row carries the error) nor
+    for missing depth (the row is scored without metric scale)."""
+    base = {"pose_mode": pose_mode, "scale_method": scale_method}
+    mp = match_pair(matcher, rec, images_root, depth, method, base)
+    return mp if isinstance(mp, dict) else score_pair(mp, method, pose_mode, scale_method, threshold_px, base)
+
+
 def main(release, images_root, method, out, boxes=None, workers: int = 1, *, matcher_conf: dict | None = None,
          pose_mode: str = "paper", scale_method: str = "paper", threshold_px: float = 0.5, name: str | None = None,
          split: str | None = None, limit: int | None = None, overwrite: bool = False,
-         depth_config: str = "auto") -> Path:
+         depth_config: str = "auto", scoring_threads: int = 0) -> Path:
     """Evaluate `method` (a registered name, `module:callable` or a matcher object) on a release.
 
     Writes the SPEC §6 rows (plus `match_ms`, `pose_ms`, `scale`, `R_est`, `t_est`,
-    `pose_mode`, `scale_method`, `error`) to `out` and returns its path."""
+    `pose_mode`, `scale_method`, `error`, `unscored_reason`) to `out` and returns its path.
+    `scoring_threads` (with `workers=1`): pose and scale of a pair run in that many background
+    threads while the next pairs are matched, so scoring hides behind a GPU matcher; the rows
+    are the same, but on a CPU matcher `time_ms` then includes the contention."""
     if pose_mode not in POSE_MODES:
         raise ConfigError(f"pose_mode: expected one of {POSE_MODES}, got {pose_mode!r}")
     if scale_method not in SCALE_METHODS:
@@ -153,8 +183,15 @@ def main(release, images_root, method, out, boxes=None, workers: int = 1, *, mat
                 local.m = get_matcher(method, **conf)
         return local.m
 
+    base = {"pose_mode": pose_mode, "scale_method": scale_method}
+    scorer = ThreadPoolExecutor(max_workers=scoring_threads) if scoring_threads and workers <= 1 else None
+
     def compute(rec):
-        return evaluate_pair(matcher(), rec, images_root, depth, label, pose_mode, scale_method, threshold_px)
+        if scorer is None:
+            return evaluate_pair(matcher(), rec, images_root, depth, label, pose_mode, scale_method, threshold_px)
+        mp = match_pair(first, rec, images_root, depth, label, base)  # the next pair is matched meanwhile
+        return mp if isinstance(mp, dict) else scorer.submit(score_pair, mp, label, pose_mode, scale_method,
+                                                             threshold_px, base)
 
     header = make_header(
         rel,
@@ -168,7 +205,11 @@ def main(release, images_root, method, out, boxes=None, workers: int = 1, *, mat
             "depth_config": dconf,
         },
     )
-    return run_rows(records, compute, Path(out), header, workers, overwrite, desc=f"eval {label}")
+    try:
+        return run_rows(records, compute, Path(out), header, workers, overwrite, desc=f"eval {label}")
+    finally:
+        if scorer is not None:
+            scorer.shutdown(wait=True)
 
 
 # --------------------------------------------------------------------------- CLI
@@ -231,6 +272,13 @@ def configure_cli(parser: argparse.ArgumentParser) -> None:
         help="depth for the metric scale: auto (eval_depth, the native maps, when the release has it, else depth), "
         "eval_depth or depth",
     )
+    parser.add_argument(
+        "--scoring-threads",
+        type=arg_int(0, 64),
+        default=0,
+        help="score (pose + scale) in this many background threads while the next pairs are matched (with "
+        "--workers 1; default 0: inline). Same rows; a CPU matcher's time_ms then includes the contention",
+    )
     parser.add_argument("--limit", type=arg_int(1), help="only the first N pairs (smoke tests)")
     parser.add_argument(
         "--overwrite", action="store_true", help="discard previous results / an unfinished run at --out"
@@ -270,6 +318,7 @@ def run_cli(args: argparse.Namespace) -> int:
                 limit=args.limit,
                 overwrite=args.overwrite,
                 depth_config=args.depth_config,
+                scoring_threads=args.scoring_threads,
             )
     except ValueError as e:
         if isinstance(e, InputDataError):

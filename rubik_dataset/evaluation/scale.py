@@ -127,8 +127,10 @@ def ransac_scale(A: np.ndarray, t: np.ndarray, delta: float = 1.0, max_candidate
 def _paper_scale(X1, X2, R, t, delta: float) -> float:
     from scipy.optimize import least_squares
 
+    RX1 = (R @ X1.T).T  # the authors compute it at every call; once gives the same numbers
+
     def huber_values(s):  # the authors' cost function: Huber *values*, which least_squares then squares
-        res = np.linalg.norm((R @ X1.T).T + s * t - X2, axis=1)
+        res = np.linalg.norm(RX1 + s * t - X2, axis=1)
         return huber(res, delta)
 
     return float(least_squares(huber_values, 1.0, bounds=(0, np.inf)).x[0])
