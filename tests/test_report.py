@@ -139,3 +139,32 @@ def test_bad_inputs(results, tmp_path):
     with pytest.raises(InputDataError, match="different bins"):
         agg.load_results([tmp_path / "mixed.parquet"])
     assert SPEC_COLUMNS == list(agg.SPEC_COLUMNS)
+
+
+def test_pooled_and_rotation_metrics_known_answers(tmp_path):
+    """Box 1: 2 pairs, both right; box 2: 6 pairs, all rotations 8° off. Mean over boxes and pooled differ."""
+    rows = []
+    for i in range(8):
+        box = 1 if i < 2 else 2
+        ok = box == 1
+        rows.append({"method": "M", "pair_id": f"p{i}", "box": box, "overlap_bin": BOXES[box][0],
+                     "scale_bin": BOXES[box][1], "angle_bin": BOXES[box][2], "rot_err_deg": 1.0 if ok else 8.0,
+                     "trans_err_m": 0.5 if ok else None, "trans_err_deg": 1.0 if ok else 2.0,
+                     "success": ok if ok else None, "time_ms": 1.0, "n_matches": 10, "n_inliers": 5,
+                     "unscored_reason": "" if ok else "no depth: test"})
+    df = agg.check_results(pd.DataFrame(rows))
+    pooled = agg.pooled_table(df).set_index("method").loc["M"]
+    assert pooled.n_pairs == 8 and pooled.n_scored == 2 and pooled.success_pct == pytest.approx(100.0)
+    # rotation errors 1° ×2, 8° ×6, curve (0, 0) (1, 1/8) (1, 2/8) (8, 3/8) … (8, 1): AUC@10° = (1/16 + 7·5/16 + 2) / 10
+    assert pooled["rot_auc@10deg"] == pytest.approx(100 * (1 / 16 + 7 * 5 / 16 + 2) / 10)
+    assert pooled["rot_auc@5deg"] == pytest.approx(100 * (1 / 16 + 4 * 2 / 8) / 5)
+    auc = agg.auc_table(df)[0].set_index("method").loc["M"]
+    # mean over boxes: box 1 (1°, 1°) -> (1/4 + 9) / 10; box 2 (8° ×6) -> (8/12 + 2) / 10
+    assert auc["rot_auc@10deg"] == pytest.approx(100 * ((0.25 + 9) / 10 + (8 / 12 + 2) / 10) / 2)
+    # the metric-translation AUC leaves the unscored pairs out: box 1 only, (0.125 + 0.5) / 1
+    assert auc["auc@1m"] == pytest.approx(62.5) and pooled["auc@1m"] == pytest.approx(62.5)
+    main = agg.main_table(df).set_index("method").loc["M"]
+    assert main.success_pct == pytest.approx(100.0) and main.n_unscored == 6 and main.n_boxes == 2
+    notes = report.unscored_notes(df)
+    assert notes == ["M: 6 of 8 pairs have no metric scale (no depth: test); its success and metric-translation "
+                     "metrics use the other pairs."]
