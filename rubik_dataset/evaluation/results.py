@@ -18,7 +18,8 @@ import json
 import math
 import os
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +33,7 @@ from rubik_dataset.evaluation.inputs import PairRecord
 from rubik_dataset.evaluation.metrics import is_success, pose_errors
 
 RESULTS_FORMAT = 1
+PENDING_ROWS = 4  # rows scored in the background that may wait before the producer blocks
 HEADER_KEY = b"rubik_eval"
 RESULT_SCHEMA = pa.schema([
     ("method", pa.string()), ("pair_id", pa.string()), ("box", pa.int32()),
@@ -42,6 +44,7 @@ RESULT_SCHEMA = pa.schema([
     ("match_ms", pa.float64()), ("pose_ms", pa.float64()), ("scale", pa.float64()),
     ("R_est", pa.list_(pa.float64())), ("t_est", pa.list_(pa.float64())),
     ("pose_mode", pa.string()), ("scale_method", pa.string()), ("error", pa.string()),
+    ("unscored_reason", pa.string()),
 ])
 SPEC_COLUMNS = [f.name for f in RESULT_SCHEMA][:13]
 
@@ -58,23 +61,31 @@ def row(method: str, rec: PairRecord, **kw) -> dict:
            "scale_bin": rec.scale_bin, "angle_bin": rec.angle_bin, "rot_err_deg": math.inf, "trans_err_m": math.inf,
            "trans_err_deg": math.inf, "success": False, "time_ms": math.nan, "n_matches": 0, "n_inliers": 0,
            "match_ms": math.nan, "pose_ms": math.nan, "scale": math.nan, "R_est": None, "t_est": None,
-           "pose_mode": None, "scale_method": None, "error": ""}
+           "pose_mode": None, "scale_method": None, "error": "", "unscored_reason": ""}
     out.update(kw)
     return out
 
 
-def score_pose(rec: PairRecord, R, t) -> dict:
-    """Errors and success of a metric pose estimate against the record's ground truth."""
+def score_pose(rec: PairRecord, R, t, unscored: str = "") -> dict:
+    """Errors and success of a metric pose estimate against the record's ground truth.
+
+    With `unscored` (why the translation has no metric scale, e.g. no depth), `t` is a
+    direction only: the rotation and translation-angle errors are scored, the metric
+    translation error and the success are null and the row carries the reason."""
     rot, tm, tdeg = pose_errors(R, t, rec.cam2_from_cam1)
     rot, tm, tdeg = float(rot), float(tm), float(tdeg)
-    return {
+    out = {
         "rot_err_deg": rot,
         "trans_err_m": tm,
         "trans_err_deg": tdeg,
         "success": bool(is_success(rot, tm)),
         "R_est": np.asarray(R, dtype=np.float64).ravel().tolist(),
         "t_est": np.asarray(t, dtype=np.float64).tolist(),
+        "unscored_reason": "",
     }
+    if unscored:
+        out.update(trans_err_m=None, success=None, unscored_reason=unscored)
+    return out
 
 
 # --------------------------------------------------------------------------- files
@@ -174,6 +185,7 @@ def run_rows(
         return out
     mode = "a" if jpath.exists() else "w"
     n_ok = sum(1 for r in records if done.get(r.pair_id, {}).get("success"))
+    n_scored = sum(1 for r in records if done.get(r.pair_id, {}).get("success") is not None)
     n_done = sum(1 for r in records if r.pair_id in done)
     with (
         open(jpath, mode) as journal,
@@ -184,19 +196,29 @@ def run_rows(
         lock = threading.Lock()
 
         def record(r):
-            nonlocal n_ok, n_done
+            nonlocal n_ok, n_done, n_scored
             with lock:
                 journal.write(json.dumps(r) + "\n")
                 journal.flush()
                 done[r["pair_id"]] = r
                 n_done += 1
                 n_ok += bool(r["success"])
+                n_scored += r["success"] is not None  # None: no metric scale (no depth)
                 bar.update(1)
-                bar.set_postfix(success=f"{100 * n_ok / max(n_done, 1):.1f}%")
+                bar.set_postfix(success=f"{100 * n_ok / n_scored:.1f}%" if n_scored else "n/a (no depth)")
 
         if workers <= 1:
+            pending: deque[Future] = deque()  # `compute` may hand back a Future (scoring in the background)
             for rec in todo:
-                record(compute(rec))
+                r = compute(rec)
+                if isinstance(r, Future):
+                    pending.append(r)
+                    while pending and (pending[0].done() or len(pending) > PENDING_ROWS):
+                        record(pending.popleft().result())
+                else:
+                    record(r)
+            while pending:
+                record(pending.popleft().result())
         else:
             with ThreadPoolExecutor(max_workers=workers) as pool:  # OpenCV / torch release the GIL
                 for r in pool.map(compute, todo):
