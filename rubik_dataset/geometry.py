@@ -41,15 +41,19 @@ def check_intrinsics(K, name: str = "K", atol: float = 1e-9) -> None:
     shape = tuple(np.shape(K)) if not isinstance(K, torch.Tensor) else tuple(K.shape)
     if len(shape) < 2 or shape[-2:] != (3, 3):
         raise ValueError(f"{name}: expected a 3×3 intrinsics matrix (optionally batched), got shape {shape}")
-    k = to_torch(K, dtype=torch.float64)
-    if not torch.isfinite(k).all():
+    # numpy for numpy input: the evaluator checks every pair's K, a tensor round trip costs more
+    # than the check (measured 0.25 ms against ~10 µs)
+    k = np.asarray(K, dtype=np.float64) if is_numpy(K) else K.detach().double().cpu().numpy()
+    if not np.isfinite(k).all():
         raise ValueError(f"{name}: intrinsics contain non-finite values")
     if (k[..., 0, 0] <= 0).any() or (k[..., 1, 1] <= 0).any():
         raise ValueError(f"{name}: focal lengths must be positive")
-    bottom = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64, device=k.device)
-    if (k[..., 2, :] - bottom).abs().amax() > atol or k[..., 1, 0].abs().amax() > atol:
+    if np.abs(k[..., 2, :] - (0.0, 0.0, 1.0)).max() > atol:
         raise ValueError(f"{name}: expected a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]; got bottom row "
                          f"{k.reshape(-1, 3, 3)[0, 2].tolist()} (a scaled K such as 2·K is not a camera)")
+    if np.abs(k[..., 1, 0]).max() > atol:
+        raise ValueError(f"{name}: expected a pinhole matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]]; K[1, 0] is "
+                         f"{float(np.abs(k[..., 1, 0]).max()):.3g}, not 0 (a transposed K?)")
 
 
 def check_rotation(R, name: str = "R", atol: float = 1e-4) -> None:
@@ -57,15 +61,24 @@ def check_rotation(R, name: str = "R", atol: float = 1e-4) -> None:
     shape = tuple(np.shape(R)) if not isinstance(R, torch.Tensor) else tuple(R.shape)
     if len(shape) < 2 or shape[-2:] != (3, 3):
         raise ValueError(f"{name}: expected a 3×3 rotation matrix (optionally batched), got shape {shape}")
-    r = to_torch(R, dtype=torch.float64)
-    if not torch.isfinite(r).all():
-        raise ValueError(f"{name}: rotation contains non-finite values")
-    eye = torch.eye(3, dtype=torch.float64, device=r.device)
-    # RᵀR and det R written elementwise: a LAPACK/BLAS call would wake a thread pool that
-    # then busy-waits beside the native co-visibility kernel (measured ~10 % slower)
-    gram = (r[..., :, :, None] * r[..., :, None, :]).sum(-3)
-    det = (r[..., 0, :] * torch.linalg.cross(r[..., 1, :], r[..., 2, :], dim=-1)).sum(-1)
-    err = (gram - eye).abs().amax()
+    # numpy for numpy input (the evaluator checks each pair; a tensor round trip costs more than
+    # the check). RᵀR and det R written elementwise: a LAPACK/BLAS call would wake a thread pool
+    # that then busy-waits beside the native co-visibility kernel (measured ~10 % slower)
+    if is_numpy(R):
+        r = np.asarray(R, dtype=np.float64)
+        if not np.isfinite(r).all():
+            raise ValueError(f"{name}: rotation contains non-finite values")
+        gram = (r[..., :, :, None] * r[..., :, None, :]).sum(-3)
+        det = (r[..., 0, :] * np.cross(r[..., 1, :], r[..., 2, :])).sum(-1)
+        err = np.abs(gram - np.eye(3)).max()
+    else:
+        r = R.to(torch.float64)
+        if not torch.isfinite(r).all():
+            raise ValueError(f"{name}: rotation contains non-finite values")
+        eye = torch.eye(3, dtype=torch.float64, device=r.device)
+        gram = (r[..., :, :, None] * r[..., :, None, :]).sum(-3)
+        det = (r[..., 0, :] * torch.linalg.cross(r[..., 1, :], r[..., 2, :], dim=-1)).sum(-1)
+        err = (gram - eye).abs().amax()
     if err > atol or (det < 0).any():
         raise ValueError(f"{name}: not a rotation: orthonormal with det +1 expected (max |RᵀR−I| = {float(err):.2e}, "
                          f"min det = {float(det.min()):.3g})")

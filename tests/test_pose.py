@@ -169,3 +169,21 @@ def test_recover_pose_is_opencvs():
                 np.testing.assert_array_equal(m, m_cv.ravel() > 0)
                 calls += 1
     assert calls >= 48
+
+
+def test_pose_and_scale_apply_the_package_input_rules():
+    """estimate_relative_pose and recover_metric_scale check K, R and t with geometry's rules
+    (the ones co-visibility applies): a transposed or scaled K, a reflection, a zero direction."""
+    from rubik_dataset.evaluation.scale import recover_metric_scale
+
+    K = np.array([[300.0, 0, 200], [0, 300, 112], [0, 0, 1]])
+    pts = np.random.default_rng(0).uniform(0, 200, (20, 2))
+    for bad, what in ((K.T, "bottom row"), (2 * K, "scaled K"), (np.diag([-300.0, 300, 1]), "positive")):
+        with pytest.raises(ValueError, match=what):
+            estimate_relative_pose(pts, pts + 1, bad, K)
+        with pytest.raises(ValueError, match=what):
+            recover_metric_scale(pts, pts, np.ones((50, 50)), np.ones((50, 50)), K, bad, np.eye(3), [1, 0, 0])
+    with pytest.raises(ValueError, match="not a rotation"):
+        recover_metric_scale(pts, pts, np.ones((50, 50)), np.ones((50, 50)), K, K, np.diag([1.0, 1, -1]), [1, 0, 0])
+    with pytest.raises(ValueError, match="non-zero translation"):
+        recover_metric_scale(pts, pts, np.ones((50, 50)), np.ones((50, 50)), K, K, np.eye(3), [0, 0, 0])

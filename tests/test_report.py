@@ -168,3 +168,25 @@ def test_pooled_and_rotation_metrics_known_answers(tmp_path):
     notes = report.unscored_notes(df)
     assert notes == ["M: 6 of 8 pairs have no metric scale (no depth: test); its success and metric-translation "
                      "metrics use the other pairs."]
+
+
+def test_results_of_different_releases_are_not_mixed(tmp_path):
+    """Two methods scored on two releases (other pairs or labels) never share one report; the
+    same release, or files without a header (hand-made), do."""
+    from rubik_dataset.evaluation.results import write_results
+
+    def header(identity):
+        return {"format": 1, "release": identity, "release_dir": f"/r/{identity}", "config": {}}
+
+    def full(rows):
+        return [{**{f.name: None for f in RESULT_SCHEMA}, **r} for r in rows]
+
+    a = write_results(full(_rows("A")), tmp_path / "A.parquet", header("aaaa"))
+    b = write_results(full(_rows("RoMa")), tmp_path / "B.parquet", header("bbbb"))
+    c = write_results(full(_rows("C")), tmp_path / "C.parquet", header("aaaa"))
+    with pytest.raises(InputDataError, match="score different releases") as e:
+        agg.load_results([a, b])
+    assert "A.parquet" in str(e.value) and "B.parquet" in str(e.value)
+    with pytest.raises(InputDataError, match="score different releases"):
+        report.main([a, b], tmp_path / "rep", n_boot=10, figures=False)
+    assert set(agg.load_results([a, c]).method) == {"A", "C"}

@@ -37,6 +37,7 @@ from rubik_dataset.evaluation.metrics import (
     rotation_auc,
     translation_auc,
 )
+from rubik_dataset.evaluation.results import read_header
 
 SPEC_COLUMNS = ("method", "pair_id", "box", "overlap_bin", "scale_bin", "angle_bin", "rot_err_deg", "trans_err_m",
                 "trans_err_deg", "success", "time_ms", "n_matches", "n_inliers")
@@ -47,7 +48,7 @@ def load_results(paths) -> pd.DataFrame:
     """Concatenate results files, checking the SPEC §6 columns and (method, pair_id) uniqueness."""
     import pyarrow.parquet as pq
 
-    frames = []
+    frames, releases = [], {}
     for p in paths:
         p = Path(p)
         if not p.exists():
@@ -61,8 +62,16 @@ def load_results(paths) -> pd.DataFrame:
             raise InputDataError(f"{p}: missing columns {missing} (per-pair results format: SPEC §6)")
         df["source"] = str(p)
         frames.append(df)
+        header = read_header(p)
+        if header is not None:
+            releases.setdefault(header.get("release"), []).append(
+                f"{p} (release {header.get('release_dir')}, manifest {str(header.get('release'))[:12]}…)")
     if not frames:
         raise InputDataError("no results files given")
+    if len(releases) > 1:  # success rates over different pair sets (or labels) are not comparable
+        raise InputDataError("these results score different releases and cannot share one report:\n  " +
+                             "\n  ".join(x for files in releases.values() for x in files) +
+                             "\nre-run `rubik eval` on one release for every method")
     df = pd.concat(frames, ignore_index=True)
     dup = df.duplicated(["method", "pair_id"], keep=False)
     if dup.any():

@@ -37,6 +37,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from rubik_dataset.geometry import check_intrinsics
+
 POSE_MODES = ("paper", "normalized", "pixel", "fundamental")
 MIN_MATCHES = 5
 MIN_MATCHES_F = 7        # the 7-point minimum of a fundamental matrix (the authors' check)
@@ -173,9 +175,10 @@ def estimate_relative_pose(kpts1, kpts2, K1, K2, mode: str = "paper", threshold_
     if len(k1) != len(k2):
         raise ValueError(f"kpts1 and kpts2 must have the same length (one row per match), got {len(k1)} and {len(k2)}")
     K1, K2 = np.asarray(K1, dtype=np.float64), np.asarray(K2, dtype=np.float64)
-    for K, name in ((K1, "K1"), (K2, "K2")):
-        if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
-            raise ValueError(f"{name}: expected a finite 3×3 intrinsics matrix with positive focals")
+    check_intrinsics(K1, "K1")  # the package's one set of input rules (geometry.py)
+    check_intrinsics(K2, "K2")
+    if K1.shape != (3, 3) or K2.shape != (3, 3):
+        raise ValueError(f"K1, K2: expected one 3×3 intrinsics matrix each, got {K1.shape} and {K2.shape}")
     n = len(k1)
     finite = np.isfinite(k1).all(1) & np.isfinite(k2).all(1)
     if finite.sum() < MIN_MATCHES:

@@ -28,6 +28,8 @@ import math
 
 import numpy as np
 
+from rubik_dataset.geometry import check_intrinsics, check_rotation
+
 SCALE_METHODS = ("paper", "huber", "ransac")
 
 
@@ -153,9 +155,15 @@ def recover_metric_scale(kpts1, kpts2, depth1, depth2, K1, K2, R, t_unit, method
     for d, name in ((depth1, "depth1"), (depth2, "depth2")):
         if np.ndim(d) != 2:
             raise ValueError(f"{name}: expected an H×W depth map, got shape {np.shape(d)}")
+    check_intrinsics(K1, "K1")  # the package's one set of input rules (geometry.py)
+    check_intrinsics(K2, "K2")
+    check_rotation(R, "R")
     R = np.asarray(R, dtype=np.float64)
     t = np.asarray(t_unit, dtype=np.float64).reshape(3)
-    t = t / np.linalg.norm(t)
+    norm = np.linalg.norm(t)
+    if not np.isfinite(norm) or norm == 0:
+        raise ValueError(f"t_unit: expected a finite, non-zero translation direction, got {t.tolist()}")
+    t = t / norm
     use = np.isfinite(k1).all(1) & np.isfinite(k2).all(1)
     if method != "paper" and inliers is not None:
         inliers = np.asarray(inliers, dtype=bool).reshape(-1)
