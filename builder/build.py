@@ -33,7 +33,7 @@ import numpy as np
 
 from rubik_dataset import schema
 from rubik_dataset.boxes import load_box_set
-from rubik_dataset.builder import criteria, lift, pairs, release, sample
+from rubik_dataset.builder import criteria, lift, pairs, release, sample, stability
 from rubik_dataset.builder.depth import stage as depth_stage
 from rubik_dataset.builder.depth.registry import provider_names
 from rubik_dataset.builder.executors import add_executor_arguments, make_executor
@@ -70,6 +70,9 @@ class BuildConfig:
     prune: bool = True                    # conservative frustum test before the dense stage
     tau: float = 0.05                     # SPEC §2 depth tolerance
     eps_deg: float = 5.0                  # SPEC §2 normal tolerance
+    labels: str = "paper"                 # label preset: "paper" (SPEC §2 exactly) or "robust" (criteria.py)
+    stability: dict | None = None         # box stability error model and draws (stability.StabilityConf)
+    min_box_stability: float = 0.0        # sample only pairs at least this stable (0: every pair)
     boxes: str = "paper"                  # "paper" or the path of a boxes.json
     chunk_pairs: int = 4096               # dense stage: pairs per chunk file (resume granularity)
     batch_size: int = 16                  # pairs per pair_criteria call
@@ -90,6 +93,14 @@ class BuildConfig:
                 raise ConfigError(f"BuildConfig: {name} must be >= {lo}, got {getattr(self, name)}")
         if not (self.tau > 0 and 0 <= self.eps_deg < 90):
             raise ConfigError(f"BuildConfig: tau must be > 0 and eps_deg in [0, 90), got {self.tau}, {self.eps_deg}")
+        if self.labels not in criteria.LABEL_PRESETS:
+            raise ConfigError(f"BuildConfig: labels must be one of {sorted(criteria.LABEL_PRESETS)}, "
+                              f"got {self.labels!r}")
+        st = self.stability_conf  # validates
+        if not (isinstance(self.min_box_stability, (int, float)) and 0 <= self.min_box_stability <= 1):
+            raise ConfigError(f"BuildConfig: min_box_stability must be in [0, 1], got {self.min_box_stability!r}")
+        if self.min_box_stability > 0 and st.draws == 0:
+            raise ConfigError("BuildConfig: min_box_stability needs stability draws (stability={'draws': 16})")
 
     def to_json(self) -> dict:
         """The configuration as the release records it (runtime-only fields left out)."""
@@ -98,11 +109,16 @@ class BuildConfig:
             d.pop(k)
         d["scenes"] = list(self.scenes) if isinstance(self.scenes, tuple) else self.scenes
         d["resolution"] = list(self.resolution) if self.resolution else None
+        d["stability"] = self.stability_conf.to_json()
         return d
 
     @property
     def label_params(self) -> criteria.LabelParams:
-        return criteria.LabelParams(tau=self.tau, eps_deg=self.eps_deg)
+        return criteria.LabelParams.preset(self.labels, tau=self.tau, eps_deg=self.eps_deg)
+
+    @property
+    def stability_conf(self) -> stability.StabilityConf:
+        return stability.StabilityConf.from_dict(self.stability)
 
 
 def release_split(conf: BuildConfig) -> str:
@@ -201,7 +217,9 @@ def _build(root: Path, out: Path, conf: BuildConfig, work: Path, device: str, bo
                       executor=executor, refresh=refresh)
 
     with timer("sample"):
-        sampler = sample.BoxSampler(boxes, conf.pairs_per_box, conf.seed)
+        st_conf = conf.stability_conf
+        reserve = st_conf.reserve if conf.min_box_stability > 0 else 1
+        sampler = sample.BoxSampler(boxes, conf.pairs_per_box, conf.seed, reserve=reserve)
         scene_images = {}
         for s in kept:
             if pairs.scene_done(pairs_dir / s) is None:
@@ -217,6 +235,17 @@ def _build(root: Path, out: Path, conf: BuildConfig, work: Path, device: str, bo
         raise RubikError(f"no candidate pair of {len(kept)} scene(s) falls in any box: the scenes are too small "
                          "or the depth is invalid (check the depth cache); nothing to release")
 
+    with timer("stability"):
+        def evaluate(rows):
+            return stability.stability_of(rows, scene_images, depth_cache, params, st_conf, boxes, device=device,
+                                          progress=progress)
+        stable_report = {}
+        if conf.min_box_stability > 0:
+            picked, stable_report = stability.select_stable(picked, conf.pairs_per_box, conf.min_box_stability,
+                                                            evaluate)
+        else:
+            picked.update(evaluate(picked))
+
     with timer("release"):
         split = release_split(conf)
         rows = criteria.label_sampled(picked, scene_images, depth_cache, params, batch_size=conf.batch_size,
@@ -228,8 +257,16 @@ def _build(root: Path, out: Path, conf: BuildConfig, work: Path, device: str, bo
         tables = release.release_tables(rows, scene_images, depth_cache, depth_cache.name, per_scene_split)
         box_counts = sampler.counts_json()
         in_release = {int(b): int(n) for b, n in zip(*np.unique(rows["box"], return_counts=True))}
+        median_stab = {int(b): float(np.nanmedian(rows["box_stability"][rows["box"] == b]))
+                       for b in in_release if np.isfinite(rows["box_stability"][rows["box"] == b]).any()}
         for c in box_counts:
             c["in_release"] = in_release.get(c["box"], 0)
+            c["median_box_stability"] = median_stab.get(c["box"])
+            if conf.min_box_stability > 0:  # the reserve stands in for `available`: what was looked at
+                rep = stable_report.get(c["box"], {"evaluated": 0, "unstable": 0})
+                c["sampled"] = min(c["requested"], rep["evaluated"] - rep["unstable"])
+                c["shortfall"] = c["requested"] - c["sampled"]
+                c.update({"stability_evaluated": rep["evaluated"], "unstable": rep["unstable"]})
         totals = {
             "n_pairs_total": sum(v.get("n_pairs", 0) for v in pair_stats.values()),
             "n_candidates": sum(v.get("n_candidates", 0) for v in pair_stats.values()),
@@ -248,6 +285,8 @@ def _build(root: Path, out: Path, conf: BuildConfig, work: Path, device: str, bo
             "stages": {"lift": {"key": lift_conf.config_key, "poses_sha256": lift_ids},
                        "depth": {"key": depth_cache.name, "index_sha256": depth_id},
                        "pairs": pairs_key, "dense": dense_key},
+            "labels": {"preset": conf.labels, "options": params.options().to_dict()},
+            "stability": {**st_conf.to_json(), "min_box_stability": conf.min_box_stability},
             "counts": {**totals, "rebinned_on_release": n_rebinned},
             "boxes": box_counts,
             "build": {"device": device, "executor": executor.describe(),
@@ -339,6 +378,19 @@ def configure_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--boxes", default=d.boxes, help="'paper' (33 boxes) or a boxes.json (default: %(default)s)")
     parser.add_argument("--no-prune", action="store_true", help="skip the conservative frustum pruning")
     parser.add_argument(
+        "--labels", default=d.labels, choices=sorted(criteria.LABEL_PRESETS),
+        help="co-visibility test: 'paper' (SPEC §2, the paper's method exactly) or 'robust' (line-of-sight "
+             "normal test, per-tap depth test, pose tolerance; docs/core.md) (default: %(default)s)")
+    parser.add_argument(
+        "--stability", nargs="+", default=None, metavar="OPTION",
+        help="box stability: draws, rot_sigma_deg, trans_sigma_m, depth_scale_sigma, reserve as key=value, "
+             "a JSON object or @file.json (default: draws=16 rot_sigma_deg=0.1 trans_sigma_m=0.05 "
+             "depth_scale_sigma=0.02; draws=0 leaves the columns null)")
+    parser.add_argument(
+        "--min-box-stability", type=float, default=d.min_box_stability, metavar="FRACTION",
+        help="sample only pairs whose box survives at least this fraction of the draws, e.g. 0.8 "
+             "(default: %(default)s = every pair)")
+    parser.add_argument(
         "--chunk-pairs",
         type=arg_int(1),
         default=d.chunk_pairs,
@@ -382,6 +434,9 @@ def run_cli(args: argparse.Namespace) -> int:
         version=args.version,
         prune=not args.no_prune,
         boxes=args.boxes,
+        labels=args.labels,
+        stability=parse_options(args.stability, "--stability") or None,
+        min_box_stability=args.min_box_stability,
         chunk_pairs=args.chunk_pairs,
         batch_size=args.batch_size,
         device=args.device,

@@ -33,7 +33,7 @@ from rubik_dataset.builder.depth.stage import load_depth
 from rubik_dataset.builder.executors import LocalExecutor
 from rubik_dataset.builder.sample import box_criteria
 from rubik_dataset.caching import write_parquet_atomic
-from rubik_dataset.covisibility import pair_criteria
+from rubik_dataset.covisibility import LabelOptions, pair_criteria
 from rubik_dataset.errors import RubikError
 from rubik_dataset.geometry import relative_pose
 from rubik_dataset.stage import StageDir
@@ -44,18 +44,45 @@ CHUNK_SCHEMA = pa.schema([("i", pa.int32()), ("j", pa.int32()), ("overlap_pct", 
 CRITERIA = ("overlap_pct", "scale_ratio", "viewpoint_deg")
 
 
+# Label presets (`rubik build --labels`): "paper" is SPEC §2 bit for bit; "robust" is the
+# combination measured closest to exact visibility (docs/core.md, "Label options"): the normal
+# test against the line of sight, each bilinear tap tested on its own (no blending across depth
+# edges), and a depth tolerance for a lift's centimetre pose errors.
+LABEL_PRESETS = {
+    "paper": {},
+    "robust": {"normal_test": "ray", "depth_sampling": "taps", "abs_tol_m": 0.05, "rot_tol_deg": 0.1},
+}
+
+
 @dataclass(frozen=True)
 class LabelParams:
-    """What defines a label map besides the inputs (SPEC §2)."""
+    """What defines a label map besides the inputs (SPEC §2, and the options beyond it)."""
 
     tau: float = 0.05
     eps_deg: float = 5.0
+    normal_test: str = "optical_axis"
+    depth_sampling: str = "bilinear"
+    abs_tol_m: float = 0.0
+    rot_tol_deg: float = 0.0
+
+    @classmethod
+    def preset(cls, name: str, tau: float = 0.05, eps_deg: float = 5.0) -> LabelParams:
+        if name not in LABEL_PRESETS:
+            raise ValueError(f"labels: expected one of {sorted(LABEL_PRESETS)}, got {name!r}")
+        return cls(tau=tau, eps_deg=eps_deg, **LABEL_PRESETS[name])
+
+    def options(self) -> LabelOptions:
+        return LabelOptions(tau=self.tau, eps_deg=self.eps_deg, normal_test=self.normal_test,
+                            depth_sampling=self.depth_sampling, abs_tol_m=self.abs_tol_m, rot_tol_deg=self.rot_tol_deg)
 
     def kwargs(self) -> dict:
-        return {"tau": self.tau, "eps_deg": self.eps_deg}
+        return {"options": self.options()}
 
     def key(self) -> dict:
-        return {"tau": self.tau, "eps_deg": self.eps_deg}
+        # the paper's key is what it was before the options existed: its caches stay valid
+        if self.options().is_paper:
+            return {"tau": self.tau, "eps_deg": self.eps_deg}
+        return self.options().to_dict()
 
 
 # --------------------------------------------------------------------------- maps on a device

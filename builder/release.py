@@ -65,6 +65,8 @@ def pairs_table(rows: dict, scenes: dict, scene_split: dict[str, str]) -> pa.Tab
         col[name] = _null_nan(rows[name])
     for name in ("overlap_bin", "scale_bin", "angle_bin", "box"):
         col[name] = [int(x) for x in rows[name]]
+    for name in ("box_stability", "overlap_pct_std", "scale_ratio_std", "viewpoint_deg_std"):
+        col[name] = _null_nan(rows[name]) if name in rows else [None] * n
     col["covis1"] = list(rows["labels1"])
     col["covis2"] = list(rows["labels2"])
     return pa.table({c: col[c] for c in col}, schema=schema.arrow_schema(schema.PAIRS_CONFIG))

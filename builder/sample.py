@@ -68,6 +68,7 @@ class BoxSampler:
     boxes: tuple
     pairs_per_box: int
     seed: int = 0
+    reserve: int = 1  # keep reserve × pairs_per_box per box (candidates for a stability minimum)
     counts: dict[int, BoxCounts] = field(init=False)
     n_seen: int = field(init=False, default=0)
     n_binned: int = field(init=False, default=0)  # pairs inside a bin of every criterion
@@ -76,6 +77,8 @@ class BoxSampler:
     def __post_init__(self):
         if self.pairs_per_box < 1:
             raise ValueError(f"pairs_per_box must be >= 1, got {self.pairs_per_box}")
+        if self.reserve < 1:
+            raise ValueError(f"reserve must be >= 1, got {self.reserve}")
         self.boxes = tuple(self.boxes)
         self.counts = {b.id: BoxCounts(b.id, self.pairs_per_box) for b in self.boxes}
 
@@ -108,7 +111,7 @@ class BoxSampler:
             old = self._keep.get(int(box_id))
             if old is not None:
                 part = {k: np.concatenate([old[k], part[k]]) for k in part}
-            self._keep[int(box_id)] = _bottom_k(part, self.pairs_per_box)
+            self._keep[int(box_id)] = _bottom_k(part, self.pairs_per_box * self.reserve)
 
     def result(self) -> dict[str, np.ndarray]:
         """The sampled pairs of every box, sorted by (box, pair_id): a dict of column arrays."""

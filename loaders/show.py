@@ -37,7 +37,7 @@ LABEL_COLORS = {
 }
 _COLUMNS = ["pair_id", "scene", "image1", "image2", "channel1", "channel2", "width1", "height1", "width2",
             "height2", "overlap_pct", "scale_ratio", "viewpoint_deg", "overlap_bin", "scale_bin", "angle_bin",
-            "box", "covis1", "covis2"]
+            "box", "covis1", "covis2", "box_stability", "overlap_pct_std", "scale_ratio_std", "viewpoint_deg_std"]
 
 
 def overlay(image: np.ndarray, labels: np.ndarray, alpha: float = 0.45) -> np.ndarray:
@@ -79,7 +79,11 @@ def _title(row: dict, boxes: dict[int, dict]) -> str:
     bins = [(crit, b.get(f) if b.get(f) is not None else row[f]) for crit, f in
             (("overlap_pct", "overlap_bin"), ("scale_ratio", "scale_bin"), ("viewpoint_deg", "angle_bin"))]
     labels = ", ".join(bin_label(c, i) for c, i in bins if i is not None) or "bins n/a"
-    return (f"pair {row['pair_id']} ({row['scene']}) · box {row['box']}: {labels}\n"
+    stab = row.get("box_stability")
+    sure = "" if stab is None else (
+        f" · box stability {100 * stab:.0f} % (±{_fmt(row.get('overlap_pct_std'), '.1f', ' %')}, "
+        f"±{_fmt(row.get('scale_ratio_std'), '.2f')}, ±{_fmt(row.get('viewpoint_deg_std'), '.1f', '°')})")
+    return (f"pair {row['pair_id']} ({row['scene']}) · box {row['box']}: {labels}{sure}\n"
             f"overlap ω = {_fmt(row['overlap_pct'], '.1f', ' %')}   scale ratio δ = {_fmt(row['scale_ratio'], '.2f')}"
             f"   viewpoint angle θ = {_fmt(row['viewpoint_deg'], '.1f', '°')}")
 

@@ -246,12 +246,15 @@ class RubikPairs(torch.utils.data.Dataset):
             size it must update K, e.g. with `rubik_dataset.geometry.resize_intrinsics`).
         verify: release verification level, as in `load_rubik`.
         cache: folder of the release's memory-mapped Arrow cache (default `$RUBIK_CACHE_DIR/arrow`).
+        min_box_stability: keep the pairs whose `box_stability` is at least this (a pair without
+            the column, in a release of format 1.0, is left out).
     """
 
     def __init__(self, release_dir, image_root, boxes=None, resize=None, with_masks: bool = True,
                  with_depth: bool = False, transform: Callable[[dict], dict] | None = None, *, overlap=None,
                  scale=None, angle=None, split: str | None = None, maps_at_image_size: bool = True,
-                 image_dtype: torch.dtype = torch.float32, verify=None, cache: str | os.PathLike | None = None):
+                 image_dtype: torch.dtype = torch.float32, verify=None, cache: str | os.PathLike | None = None,
+                 min_box_stability: float | None = None):
         self.release_dir = Path(release_dir)
         self.image_root = Path(image_root)
         self._root = str(self.image_root)
@@ -270,7 +273,8 @@ class RubikPairs(torch.utils.data.Dataset):
         self._arrow_path = rel.arrow_path(PAIRS_CONFIG, cache)  # memory-mapped; written once per release
         self._table = None
         # rows of the cache this dataset holds (int64): the only per-pair array kept in memory
-        self._rows = rel.select(self._open_table(), split, boxes, overlap, scale, angle)
+        self._rows = rel.select(self._open_table(), split, boxes, overlap, scale, angle,
+                                min_box_stability=min_box_stability)
         self._depth_store = None
         if self.with_depth:
             rel.depth()  # fails now (not in a worker) when the release has no depth config

@@ -57,14 +57,33 @@ def _size_category(n: int) -> str:
 def box_table(boxes, counts: list[dict]) -> str:
     """Markdown table: one row per box with its ranges and requested/available/sampled counts."""
     by_id = {c["box"]: c for c in counts}
-    lines = ["| box | overlap % | scale ratio | viewpoint ° | requested | available | sampled | shortfall |",
-             "|---:|:---:|:---:|:---:|---:|---:|---:|---:|"]
+    stab = any(c.get("median_box_stability") is not None for c in counts)
+    lines = ["| box | overlap % | scale ratio | viewpoint ° | requested | available | sampled | shortfall |"
+             + (" median box stability |" if stab else ""),
+             "|---:|:---:|:---:|:---:|---:|---:|---:|---:|" + ("---:|" if stab else "")]
     for b in sorted(boxes, key=lambda b: b.id):
         c = by_id.get(b.id, {"requested": 0, "available": 0, "sampled": 0, "shortfall": 0})
         (o0, o1), (s0, s1), (a0, a1) = b.overlap_range, b.scale_range, b.angle_range
+        m = c.get("median_box_stability")
         lines.append(f"| {b.id} | {o0:g}–{o1:g} | {s0:.1f}–{s1:.1f} | {a0:g}–{a1:g} | {c['requested']} | "
-                     f"{c['available']} | {c['sampled']} | {c['shortfall']} |")
+                     f"{c['available']} | {c['sampled']} | {c['shortfall']} |"
+                     + ((" – |" if m is None else f" {100 * m:.0f} % |") if stab else ""))
     return "\n".join(lines)
+
+
+def stability_text(conf: dict | None, minimum: float, counts: list[dict]) -> str:
+    """What the box stability column of the card's box table means, for this release."""
+    if not conf or not conf.get("draws"):
+        return ""
+    text = (f"\n`median box stability`: the median over the box's pairs of `box_stability`, the fraction of "
+            f"{conf['draws']} perturbed draws (pose error σ {conf['rot_sigma_deg']}° and {conf['trans_sigma_m']} m "
+            f"per axis, depth scale σ {100 * conf['depth_scale_sigma']:g} % per image) whose criteria keep the pair "
+            "in its box. A low value marks a box whose pairs sit near a bin edge or whose labels depend on "
+            "centimetres of pose: filter with `load_rubik(..., min_box_stability=0.8)`.")
+    if minimum:
+        text += (f" This release keeps only pairs with `box_stability >= {minimum:g}`: a box's `sampled` counts "
+                 "the stable pairs among the candidates evaluated (see manifest.json → boxes).")
+    return text
 
 
 def column_table(config: str) -> str:
@@ -127,6 +146,11 @@ def render_card(
         "n_pairs_total": stats.get("n_pairs_total", 0),
         "n_eligible": stats.get("n_eligible", 0),
         "box_table": box_table(boxes, box_counts),
+        "labels": config.get("labels", "paper"),
+        "labels_text": " (the paper's, SPEC §2)" if config.get("labels", "paper") == "paper" else
+        " (beyond the paper: normal test against the line of sight, each depth tap tested on its own, "
+        "a depth tolerance for pose error; `manifest.json` → `labels`)",
+        "stability_text": stability_text(config.get("stability"), config.get("min_box_stability", 0.0), box_counts),
         "pair_columns": column_table(schema.PAIRS_CONFIG),
         "image_columns": column_table(schema.IMAGES_CONFIG),
         "depth_columns": column_table(schema.DEPTH_CONFIG),

@@ -56,6 +56,7 @@ from rubik_dataset.schema import (
     MANIFEST_FILE,
     PAIRS_CONFIG,
     arrow_schema,
+    conform,
 )
 from rubik_dataset.stage import check_writable, lock
 from rubik_dataset.verify import cache_dir, ensure_release, read_boxes_json
@@ -182,6 +183,8 @@ class Selection:
     def may_match(self, rg, file_schema: pa.Schema) -> bool:
         """False only when a row group's statistics prove that no row matches."""
         def minmax(col):
+            if col not in file_schema.names:
+                return None
             st = rg.column(file_schema.get_field_index(col)).statistics
             return (st.min, st.max) if st is not None and st.has_min_max else None
 
@@ -229,20 +232,26 @@ def read_table(files: list[Path], config: str, sel: Selection | None = None,
     parts = []
     for path in files:
         pf = pq.ParquetFile(path)
+        have = set(pf.schema_arrow.names)  # an older release lacks the later columns (Column.since)
+
+        def read(groups, cols):
+            t = pf.read_row_groups(groups, columns=[c for c in cols if c in have])
+            return conform(t, config, cols)
+
         if not fcols:
-            parts.append(pf.read(columns=columns))
+            parts.append(read(range(pf.num_row_groups), columns))
             continue
         groups = [g for g in range(pf.num_row_groups) if sel.may_match(pf.metadata.row_group(g), pf.schema_arrow)]
         if not groups:
             continue
-        hit = np.flatnonzero(sel.mask(pf.read_row_groups(groups, columns=fcols)))
+        hit = np.flatnonzero(sel.mask(read(groups, fcols)))
         if hit.size == 0:
             continue
         sizes = np.array([pf.metadata.row_group(g).num_rows for g in groups])
         start = np.concatenate([[0], np.cumsum(sizes)])
         gi = np.searchsorted(start, hit, side="right") - 1  # index into `groups` of each hit
         used = np.unique(gi)
-        t = pf.read_row_groups([groups[k] for k in used], columns=columns)
+        t = read([groups[k] for k in used], columns)
         used_start = np.concatenate([[0], np.cumsum(sizes[used])])[:-1]
         parts.append(t.take(pa.array(hit - start[gi] + used_start[np.searchsorted(used, gi)])))
     target = pa.schema([schema.field(c) for c in columns])
@@ -373,7 +382,7 @@ class Release:
                 pa.ipc.new_file(sink, target.with_metadata(meta)) as w:
             buffer, n = [], 0
             for f in files:  # a file at a time, in record batches of ~CACHE_BATCH_ROWS: bounded memory,
-                t = pq.read_table(f).cast(target)  # and few chunks for readers to walk
+                t = conform(pq.read_table(f), config)  # and few chunks for readers to walk
                 buffer.append(t)
                 n += t.num_rows
                 if n >= CACHE_BATCH_ROWS:

@@ -21,8 +21,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-RELEASE_FORMAT_VERSION = "1.0"
-SUPPORTED_FORMAT_VERSIONS = ("1.0",)
+RELEASE_FORMAT_VERSION = "1.1"          # 1.1: per-pair box stability columns (issue 18)
+SUPPORTED_FORMAT_VERSIONS = ("1.0", "1.1")
 
 PAIRS_CONFIG = "pairs"
 IMAGES_CONFIG = "images"
@@ -44,6 +44,7 @@ class Column:
     arrow: pa.DataType
     hf: object  # the `datasets` feature spec as a YAML-able dict/str, see `hf_features`
     doc: str
+    since: str = "1.0"  # the release format that added it; readers give older releases nulls
 
 
 def _m(n):
@@ -85,6 +86,12 @@ PAIR_COLUMNS: tuple[Column, ...] = (
     Column("covis2", IMAGE_STRUCT, "image", "co-visibility labels of image 2"),
     Column("label_width", pa.int32(), "int32", "width of the label maps (working resolution)"),
     Column("label_height", pa.int32(), "int32", "height of the label maps"),
+    Column("box_stability", pa.float64(), "float64", "fraction of perturbed draws (pose and depth error model, "
+           "manifest `stability`) that keep the pair in its box; null if not computed", "1.1"),
+    Column("overlap_pct_std", pa.float64(), "float64", "standard deviation of overlap_pct over the draws", "1.1"),
+    Column("scale_ratio_std", pa.float64(), "float64", "standard deviation of scale_ratio over the draws", "1.1"),
+    Column("viewpoint_deg_std", pa.float64(), "float64", "standard deviation of viewpoint_deg over the draws",
+           "1.1"),
 )
 
 IMAGE_COLUMNS: tuple[Column, ...] = (
@@ -125,6 +132,22 @@ DEPTH_CONFIGS = (DEPTH_CONFIG, EVAL_DEPTH_CONFIG)
 
 def arrow_schema(config: str = PAIRS_CONFIG) -> pa.Schema:
     return pa.schema([pa.field(c.name, c.arrow) for c in CONFIG_COLUMNS[config]])
+
+
+def added_after(format_version: str, config: str = PAIRS_CONFIG) -> set[str]:
+    """Columns of `config` that a release of `format_version` does not have."""
+    v = tuple(int(x) for x in str(format_version).split("."))
+    return {c.name for c in CONFIG_COLUMNS[config] if tuple(int(x) for x in c.since.split(".")) > v}
+
+
+def conform(table: pa.Table, config: str = PAIRS_CONFIG, columns=None) -> pa.Table:
+    """`table` with the columns of the current format (or `columns`) in order: a column an
+    older release lacks (see `Column.since`) comes back as nulls; the rest are cast."""
+    target = arrow_schema(config)
+    names = list(target.names if columns is None else columns)
+    cols = [table.column(n) if n in table.column_names else pa.nulls(table.num_rows, target.field(n).type)
+            for n in names]
+    return pa.table(cols, schema=pa.schema([target.field(n) for n in names])) if names else table.select([])
 
 
 def hf_features_yaml(config: str = PAIRS_CONFIG) -> list[dict]:

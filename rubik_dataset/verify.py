@@ -36,6 +36,7 @@ from rubik_dataset.schema import (
     MANIFEST_FILE,
     PAIRS_CONFIG,
     SUPPORTED_FORMAT_VERSIONS,
+    added_after,
     arrow_schema,
     make_pair_id,
     sha256_file,
@@ -195,14 +196,17 @@ def _type_str(t: pa.DataType) -> str:
     return str(t)
 
 
-def schema_errors(path: Path, config: str, rel: str) -> list[str]:
+def schema_errors(path: Path, config: str, rel: str, format_version: str | None = None) -> list[str]:
     try:
         got = pq.read_schema(path)
     except Exception as e:  # noqa: BLE001 - any pyarrow failure means an unreadable file
         return [f"{rel}: not a readable Parquet file ({e})"]
     want = arrow_schema(config)
+    newer = added_after(format_version, config) if format_version else set()
     errs = []
     for f in want:
+        if f.name in newer and f.name not in got.names:
+            continue  # a column of a later format: an older release has none
         if f.name not in got.names:
             errs.append(f"{rel}: missing column {f.name!r} ({_type_str(f.type)})")
         elif _type_str(got.field(f.name).type) != _type_str(f.type):
@@ -256,7 +260,7 @@ def verify_release(release_dir, checksums: bool = True, progress: bool = False) 
         for path in sorted((release_dir / "data" / config).glob("*.parquet")):
             rel = path.relative_to(release_dir).as_posix()
             if rel not in bad:
-                rep.schema_errors += schema_errors(path, config, rel)
+                rep.schema_errors += schema_errors(path, config, rel, rep.format_version)
     pair_files = sorted((release_dir / "data" / PAIRS_CONFIG).glob("*.parquet"))
     if not pair_files:
         rep.schema_errors.append("no pairs: data/pairs/*.parquet missing")
