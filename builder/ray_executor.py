@@ -44,7 +44,9 @@ class _Attempts:
 
 
 def _run_unit(fn, item, key: str, attempts):
-    attempts.start.remote(key)  # fire and forget: reaches the counter even if this worker dies later
+    # waited for (one round trip per unit): a start sent fire-and-forget can die unsent with a
+    # worker killed right after, and the retry would go uncounted (seen under load)
+    ray.get(attempts.start.remote(key))
     return timed_call(fn, item)
 
 
@@ -55,7 +57,7 @@ class _Actor:
         self.worker = worker_cls(*args)
 
     def run(self, item, key: str, attempts):
-        attempts.start.remote(key)
+        ray.get(attempts.start.remote(key))
         return timed_call(self.worker, item)
 
 
