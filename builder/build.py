@@ -70,7 +70,9 @@ class BuildConfig:
     prune: bool = True                    # conservative frustum test before the dense stage
     tau: float = 0.05                     # SPEC §2 depth tolerance
     eps_deg: float = 5.0                  # SPEC §2 normal tolerance
-    labels: str = "paper"                 # label preset: "paper" (SPEC §2 exactly) or "robust" (criteria.py)
+    # label preset: "robust" (the default for new builds: 95 % of released pairs in their exact box on
+    # the embedded world against 79 % for the paper's test, docs/core.md) or "paper" (SPEC §2 exactly)
+    labels: str = "robust"
     stability: dict | None = None         # box stability error model and draws (stability.StabilityConf)
     min_box_stability: float = 0.0        # sample only pairs at least this stable (0: every pair)
     boxes: str = "paper"                  # "paper" or the path of a boxes.json
@@ -336,6 +338,7 @@ def configure_cli(parser: argparse.ArgumentParser) -> None:
     parser.epilog = (
         "examples:\n"
         "  rubik build --root /data/nuscenes --out releases/rubik-test --split test\n"
+        "  rubik build --root /data/nuscenes --out releases/rubik-paper --split test --labels paper\n"
         "  rubik build --root /data/nuscenes --out releases/rubik-train --split train --pairs-per-box 5000\n"
         "  rubik build --root data/world --out releases/synth --scenes all --depth truth --resolution 200x113\n"
         "  rubik build --root /data/nuscenes --out releases/rubik-test --executor ray --ray-address auto\n"
@@ -379,8 +382,9 @@ def configure_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-prune", action="store_true", help="skip the conservative frustum pruning")
     parser.add_argument(
         "--labels", default=d.labels, choices=sorted(criteria.LABEL_PRESETS),
-        help="co-visibility test: 'paper' (SPEC §2, the paper's method exactly) or 'robust' (line-of-sight "
-             "normal test, per-tap depth test, pose tolerance; docs/core.md) (default: %(default)s)")
+        help="co-visibility test: 'robust' (line-of-sight normal test, per-tap depth test, pose tolerance: "
+             "95 %% of released pairs in their exact box on the embedded world, docs/core.md) or 'paper' (SPEC §2, "
+             "the paper's method exactly: 79 %%) (default: %(default)s)")
     parser.add_argument(
         "--stability", nargs="+", default=None, metavar="OPTION",
         help="box stability: draws, rot_sigma_deg, trans_sigma_m, depth_scale_sigma, reserve as key=value, "

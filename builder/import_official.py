@@ -39,7 +39,7 @@ from rubik_dataset.builder.executors import add_executor_arguments, executor_fro
 from rubik_dataset.caching import write_text_atomic
 from rubik_dataset.config import arg_float, arg_int, arg_resolution, format_resolution
 from rubik_dataset.conventions import DEFAULT_RESOLUTION
-from rubik_dataset.errors import InputDataError
+from rubik_dataset.errors import ConfigError, InputDataError
 from rubik_dataset.images import image_size
 from rubik_dataset.release_io import LazyTable, output_lock, write_release
 
@@ -186,7 +186,7 @@ def _eval_stats(used, dep) -> dict:
 def import_official(json_path, root, out, depth=None, *, split: str = "test", version: str = "1.0.0-official",
                     boxes: str = "paper", box_map=None, resolution=DEFAULT_RESOLUTION, eval_depth: bool = True,
                     depth_dtype: str = "float16", provider_conf: dict | None = None, tau: float = 0.05,
-                    eps_deg: float = 5.0, batch_size: int = 8, work_dir=None, executor=None,
+                    eps_deg: float = 5.0, labels: str = "paper", batch_size: int = 8, work_dir=None, executor=None,
                     max_box_disagreement: float = MAX_BOX_DISAGREEMENT, refresh: bool = False,
                     progress: bool = True, overwrite: bool = False) -> Path:
     """Build a release at `out` from the authors' `json_path` and the nuScenes images under `root`.
@@ -195,8 +195,13 @@ def import_official(json_path, root, out, depth=None, *, split: str = "test", ve
     maps, a `rubik depth` cache folder, or a depth provider name (cached in `work_dir`).
     `box_map`: a JSON file {file key: box id or [o, s, a]} for box keys in a numbering not
     read automatically. `eval_depth`: also store the native-resolution maps for the
-    evaluator (`depth_dtype`). Returns `out`."""
+    evaluator (`depth_dtype`). `labels`: the label preset of the criteria and maps, "paper" by
+    default (the authors' file was made with the paper's test). Returns `out`."""
     json_path, root, out = Path(json_path), Path(root), Path(out)
+    try:
+        label_params = criteria.LabelParams.preset(labels, tau=tau, eps_deg=eps_deg)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     if not root.is_dir():
         raise InputDataError(f"--root {root} is not a folder: pass the nuScenes root")
     raw = json_path.read_bytes() if json_path.is_file() else None
@@ -242,8 +247,7 @@ def import_official(json_path, root, out, depth=None, *, split: str = "test", ve
             maps = criteria.ImageMaps(lambda rel: _record(dep.cache, rel))
             by_scene = sorted(range(len(pairs)), key=lambda i: (pairs.scene[i], rel1[i]))  # map reuse
             got = criteria.label_pairs(maps, [rel1[i] for i in by_scene], [rel2[i] for i in by_scene],
-                                       pairs.rel_pose[by_scene], criteria.LabelParams(tau=tau, eps_deg=eps_deg),
-                                       max(1, batch_size), progress=progress)
+                                       pairs.rel_pose[by_scene], label_params, max(1, batch_size), progress=progress)
             crit = {k: np.empty_like(v) for k, v in got.items()}
             for k, v in got.items():
                 crit[k][by_scene] = v
@@ -278,7 +282,8 @@ def import_official(json_path, root, out, depth=None, *, split: str = "test", ve
             work_res = list(record_meta(dep.cache, used[0])[0])
         config = {"importer": "official", "json": json_path.name, "depth": None if dep is None else dep.label,
                   "resolution": work_res, "eval_depth": None if eval_info is None else eval_info["dtype"],
-                  "boxes": boxes, "tau": tau, "eps_deg": eps_deg, "pairs_per_box": None, "seed": None}
+                  "boxes": boxes, "tau": tau, "eps_deg": eps_deg, "labels": labels, "pairs_per_box": None,
+                  "seed": None}
         stats = {"n_pairs_total": len(pairs), "n_candidates": len(pairs), "n_eligible": len(pairs),
                  "eval_depth": eval_info}
         manifest = {
@@ -379,6 +384,9 @@ def configure_cli(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--work", "--work-dir", dest="work", type=Path, default=None, help="cache for depth (default OUT.work)"
     )
+    parser.add_argument("--labels", default="paper", choices=sorted(criteria.LABEL_PRESETS),
+                        help="co-visibility test of the criteria and label maps: 'paper' (the authors' file was made "
+                             "with it; default) or 'robust' (rubik build's default, docs/core.md)")
     parser.add_argument("--batch-size", type=arg_int(1), default=8, help="pairs per co-visibility call")
     parser.add_argument("--workers", type=arg_int(1, 256), default=1,
                         help="processes converting .npy depth maps (local executor; default 1)")
@@ -401,6 +409,7 @@ def run_cli(args: argparse.Namespace) -> int:
             resolution=args.resolution,
             eval_depth=args.eval_depth == "native",
             depth_dtype=args.depth_dtype,
+            labels=args.labels,
             batch_size=args.batch_size,
             work_dir=args.work,
             executor=ex,

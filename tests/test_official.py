@@ -28,6 +28,11 @@ def _cache(tmp_path, monkeypatch):
     monkeypatch.setenv("RUBIK_CACHE_DIR", str(tmp_path / "cache"))
 
 
+def _labels(release_dir) -> str:
+    """The label preset a release was built with: an import compared with it uses the same."""
+    return json.loads((release_dir / schema.MANIFEST_FILE).read_text())["labels"]["preset"]
+
+
 def _pairs(release):
     return pq.read_table(Path(release) / "data" / "pairs").sort_by("pair_id")
 
@@ -104,7 +109,7 @@ def test_import_with_the_builders_depth_reproduces_criteria_and_maps(release_dir
     cache = work_dir / "depth" / manifest["stages"]["depth"]["key"]
     js = export_official(release_dir, tmp_path / "rubik.json")
     assert cli_main(["import-official", str(js), "--root", str(world_root), "--out", str(tmp_path / "imp"),
-                     "--depth", str(cache)]) == 0
+                     "--depth", str(cache), "--labels", manifest["labels"]["preset"]]) == 0
     a, b = _pairs(release_dir), _pairs(tmp_path / "imp")
     # same depth, normals and core; batches differ from the builder's, and the core may take its
     # compiled or eager path by batch size, so allow a few threshold pixels to flip
@@ -141,7 +146,7 @@ def test_hand_written_file_with_npy_depth(release_dir, world_root, tmp_path):
     for name, blob in zip(depth.column("image").to_pylist(), depth.column("depth").to_pylist()):
         np.save(npy / (Path(name).stem + ".npy"), schema.decode_depth(blob))
     out = import_official(tmp_path / "rubik.json", world_root, tmp_path / "imp", depth=npy, resolution=res,
-                          progress=False)
+                          labels=_labels(release_dir), progress=False)
     b = read_pairs(out).sort_by("pair_id")
     ref = t.filter(np.isin(t.column("pair_id").to_numpy(zero_copy_only=False), b.column("pair_id").to_pylist()))
     assert b.column("box").to_pylist() == ref.column("box").to_pylist()
@@ -293,7 +298,7 @@ def unidepths(world_root, tmp_path_factory):
 def test_import_with_the_authors_npy_maps(release_dir, world_root, unidepths, tmp_path, capsys):
     js = export_official(release_dir, tmp_path / "rubik.json")
     out = import_official(js, world_root, tmp_path / "imp", depth=unidepths, resolution=(80, 45),
-                          depth_dtype="float32", work_dir=tmp_path / "work")
+                          depth_dtype="float32", work_dir=tmp_path / "work", labels=_labels(release_dir))
     err = capsys.readouterr().err
     assert "box keys read as box ids, 1-based" in err and "'1' -> box  1 (overlap 60-80 %" in err
     assert "in the box of their key" in err
@@ -333,7 +338,7 @@ def test_an_interrupted_depth_import_resumes(release_dir, world_root, unidepths,
     bad = src / (Path(images[len(images) // 2]).stem + ".npy")
     good = bad.read_bytes()
     bad.write_bytes(b"not a numpy file")  # a torn copy: the import stops there
-    kw = dict(depth=src, resolution=(80, 45), work_dir=tmp_path / "work", progress=False)
+    kw = dict(depth=src, resolution=(80, 45), work_dir=tmp_path / "work", labels=_labels(release_dir), progress=False)
     with pytest.raises(InputDataError, match=rf"{re.escape(bad.name)} .* is unreadable"):
         import_official(js, world_root, tmp_path / "imp", **kw)
     done_before = len(list((tmp_path / "work").rglob("*.npz")))
@@ -351,7 +356,8 @@ def test_keys_in_another_numbering_stop_with_the_table(release_dir, world_root, 
     data = json.loads(export_official(release_dir, tmp_path / "rubik.json").read_text())
     grid = {b.id: i + 1 for i, b in enumerate(GRID)}
     (tmp_path / "grid.json").write_text(json.dumps({str(grid[int(k)]): v for k, v in data.items()}))
-    kw = dict(depth=unidepths, resolution=(80, 45), work_dir=tmp_path / "work", progress=False)
+    kw = dict(depth=unidepths, resolution=(80, 45), work_dir=tmp_path / "work", labels=_labels(release_dir),
+              progress=False)
     with pytest.raises(InputDataError, match=r"disagree with the pairs' computed criteria for 100\.0 %") as e:
         import_official(tmp_path / "grid.json", world_root, tmp_path / "imp", **kw)
     assert "computed boxes" in str(e.value) and "box-map.suggested.json" in str(e.value)

@@ -67,7 +67,7 @@ def test_release_has_box_stability_and_filters(release_dir, world_root):
     assert np.allclose(s * 16, np.round(s * 16))  # a fraction of 16 draws
     assert (t.overlap_pct_std >= 0).all() and t.overlap_pct_std.max() > 0
     m = json.loads((release_dir / "manifest.json").read_text())
-    assert m["labels"]["preset"] == "paper" and m["stability"]["draws"] == 16
+    assert m["labels"]["preset"] == "robust" and m["stability"]["draws"] == 16
     assert any(c.get("median_box_stability") is not None for c in m["boxes"])
     assert "median box stability" in (release_dir / "README.md").read_text()
     ds = load_rubik(release_dir, min_box_stability=0.8)
