@@ -48,7 +48,7 @@ from rubik_dataset.geometry import camera_center
 from rubik_dataset.schema import MAT3, MAT4, matrices_from_arrow
 from rubik_dataset.stage import DONE_FILE, StageDir
 
-LIFT_FORMAT = "2"  # bump when the outputs change meaning; part of config_key
+LIFT_FORMAT = "3"  # bump when the outputs change meaning; part of config_key
 POSES_FILE = "poses.parquet"
 STATS_FILE = DONE_FILE  # a scene's stats are its done marker
 MODEL_DIR = "colmap"
@@ -59,7 +59,13 @@ POSES_SCHEMA = pa.schema([
     pa.field("width", pa.int32()), pa.field("height", pa.int32()), pa.field("K", MAT3),
     pa.field("cam_from_world", MAT4), pa.field("registered", pa.bool_()), pa.field("inlier", pa.bool_()),
     pa.field("planar_residual_m", pa.float64()),
+    # per-image SfM quality (null unless registered): keypoints with a 3-D point, their mean
+    # reprojection error (px) and mean track length; a weakly constrained pose has few points,
+    # a large error or short tracks
+    pa.field("sfm_points", pa.int32()), pa.field("sfm_reproj_px", pa.float64()),
+    pa.field("sfm_track_length", pa.float64()),
 ])
+QUALITY_COLUMNS = ("sfm_points", "sfm_reproj_px", "sfm_track_length")
 
 
 # --------------------------------------------------------------------------- configuration
@@ -137,6 +143,9 @@ class LiftedImage:
     registered: bool  # in the kept COLMAP model
     inlier: bool  # ground residual < threshold in an accepted scene: use it
     planar_residual_m: float | None  # ground-plane distance to the nuScenes centre
+    sfm_points: int | None = None  # keypoints with a 3-D point in the kept model (None: unregistered)
+    sfm_reproj_px: float | None = None  # their mean reprojection error, pixels
+    sfm_track_length: float | None = None  # mean track length (images per 3-D point) of those points
 
 
 def load_lifted(out_dir: str | Path, scene: str) -> tuple[dict, list[LiftedImage]]:
@@ -157,11 +166,15 @@ def load_lifted(out_dir: str | Path, scene: str) -> tuple[dict, list[LiftedImage
     lifted = t.column("cam_from_world").is_valid().to_numpy(zero_copy_only=False)
     cols = {c: t.column(c).to_pylist() for c in ("filename", "channel", "timestamp", "width", "height",
                                                   "registered", "inlier", "planar_residual_m")}
+    for c in QUALITY_COLUMNS:
+        cols[c] = t.column(c).to_pylist() if c in t.column_names else [None] * n
     images = [LiftedImage(filename=cols["filename"][i], channel=cols["channel"][i], timestamp=int(cols["timestamp"][i]),
                           width=int(cols["width"][i]), height=int(cols["height"][i]), K=K[i],
                           cam_from_world=T[i].reshape(4, 4) if lifted[i] else None,
                           registered=bool(cols["registered"][i]), inlier=bool(cols["inlier"][i]),
-                          planar_residual_m=cols["planar_residual_m"][i]) for i in range(n)]
+                          planar_residual_m=cols["planar_residual_m"][i], sfm_points=cols["sfm_points"][i],
+                          sfm_reproj_px=cols["sfm_reproj_px"][i], sfm_track_length=cols["sfm_track_length"][i])
+              for i in range(n)]
     return stats, images
 
 
@@ -263,6 +276,7 @@ def lift_scene(root: str | Path, scene: str, out_dir: str | Path, conf: LiftConf
     inlier = np.zeros(n, bool)
     residual = np.full(n, np.nan)
     lifted: list[np.ndarray | None] = [None] * n
+    quality: dict = {}
 
     if n < conf.sim3.min_inliers:
         stats["reason"] = (f"scene has {n} camera images (channels {', '.join(channels)}), "
@@ -278,6 +292,7 @@ def lift_scene(root: str | Path, scene: str, out_dir: str | Path, conf: LiftConf
             stats["reason"] = f"SfM failed: {type(e).__name__}: {e}"
     if result is not None:
         sfm_stage.write_model(result, scene_dir / MODEL_DIR)
+        quality = result.image_quality
         stats.update(
             n_registered=len(result.cam_from_model),
             n_points3D=result.n_points3D,
@@ -290,11 +305,13 @@ def lift_scene(root: str | Path, scene: str, out_dir: str | Path, conf: LiftConf
         if not result.cam_from_model:
             stats["reason"] = f"SfM built no model ({result.n_verified_pairs} verified pairs of {result.n_pairs})"
         else:
+            t_align = time.perf_counter()
             a = align_scene(images, result.cam_from_model, conf)
+            stats["align_s"] = round(time.perf_counter() - t_align, 3)
             stats.update(a.stats)  # a rejected scene keeps its residuals as diagnostics, never poses
             registered, residual, lifted, inlier = a.registered, a.residual_xy_m, a.cam_from_world, a.inlier
 
-    _write_poses(scene_dir / POSES_FILE, images, lifted, registered, inlier, residual)
+    _write_poses(scene_dir / POSES_FILE, images, lifted, registered, inlier, residual, quality)
     shutil.rmtree(scene_dir / WORK_DIR, ignore_errors=True)
     stats["wall_s"] = round(time.perf_counter() - t_start, 3)
     return sd.finish(stats)  # last: the scene is done
@@ -304,7 +321,9 @@ def _finite(x):
     return None if x is None or not math.isfinite(float(x)) else float(x)
 
 
-def _write_poses(path: Path, images, lifted, registered, inlier, residual) -> None:
+def _write_poses(path: Path, images, lifted, registered, inlier, residual, quality: dict | None = None) -> None:
+    quality = quality or {}
+    q = [quality.get(im.filename) if reg else None for im, reg in zip(images, registered)]
     cols = {
         "filename": [im.filename for im in images],
         "channel": [im.channel for im in images],
@@ -316,6 +335,9 @@ def _write_poses(path: Path, images, lifted, registered, inlier, residual) -> No
         "registered": registered.tolist(),
         "inlier": inlier.tolist(),
         "planar_residual_m": [None if not np.isfinite(r) else float(r) for r in residual],
+        "sfm_points": [None if x is None else int(x[0]) for x in q],
+        "sfm_reproj_px": [None if x is None else _finite(x[1]) for x in q],
+        "sfm_track_length": [None if x is None else _finite(x[2]) for x in q],
     }
     write_parquet_atomic(pa.table(cols, schema=POSES_SCHEMA), path)
 

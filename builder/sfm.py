@@ -25,11 +25,12 @@ from typing import Protocol, Sequence
 
 import numpy as np
 
-from rubik_dataset.errors import InputDataError, RubikError
+from rubik_dataset.errors import ConfigError, InputDataError, RubikError
 from rubik_dataset.geometry import camera_center
 from rubik_dataset.images import check_complete, read_bytes
 
 COLMAP_PIXEL_OFFSET = 0.5  # COLMAP pixel-centre convention (top-left centre at (0.5, 0.5))
+FINAL_BA_MODES = ("none", "priors", "free")  # SfmOptions.final_ba
 
 
 class SfmImage(Protocol):
@@ -69,10 +70,25 @@ class SfmOptions:
     position_priors: bool = True
     prior_sigma_xy_m: float = 0.03  # planar xy error is mount height × tilt: a few cm
     prior_sigma_z_m: float = 0.2  # planar heights are the mount heights; the terrain varies ±0.2 m
+    # refine the focal lengths and principal points in bundle adjustment (a diagnostic: the
+    # nuScenes calibration is trusted, and a shared per-channel camera absorbs little)
+    refine_intrinsics: bool = False
+    # one more global bundle adjustment of the kept model after mapping, run to convergence:
+    # "none"; "priors" (with the position priors, as in mapping); "free" (reprojection only,
+    # gauge fixed by two cameras: the chains tied by the priors during mapping stay tied, and the
+    # planar centres' few-cm errors no longer pull individual cameras)
+    final_ba: str = "none"
+    final_ba_iterations: int = 100  # Ceres iterations of the final bundle adjustment
     num_threads: int = 2
     device: str = "auto"  # "auto" (CUDA when pycolmap has it), "cpu", "cuda"
     seed: int = 0
     verbose: bool = False  # COLMAP's INFO log
+
+    def __post_init__(self):
+        if self.final_ba not in FINAL_BA_MODES:
+            raise ConfigError(f"SfmOptions.final_ba={self.final_ba!r}: expected one of {FINAL_BA_MODES}")
+        if self.final_ba_iterations < 1:
+            raise ConfigError(f"SfmOptions.final_ba_iterations={self.final_ba_iterations}: must be >= 1")
 
 
 @dataclass
@@ -87,6 +103,8 @@ class SfmResult:
     n_pairs: int
     n_verified_pairs: int
     timings_s: dict = field(default_factory=dict)
+    # filename -> (observations with a 3-D point, their mean reprojection error px, mean track length)
+    image_quality: dict = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------------- pairs (pure)
@@ -184,6 +202,58 @@ def model_poses(rec) -> dict[str, np.ndarray]:
             poses[image.name] = T
     return poses
 
+def image_quality(rec) -> dict[str, tuple[int, float, float]]:
+    """Per posed image of a Reconstruction: (number of its keypoints with a 3-D point, their
+    mean reprojection error in pixels, the mean track length of those points). Few points,
+    a large error or short tracks mean a weakly constrained pose."""
+    out = {}
+    points = rec.points3D
+    for image in rec.images.values():
+        if not image.has_pose:
+            continue
+        obs = [(p.xy, points[p.point3D_id]) for p in image.points2D if p.has_point3D()]
+        if not obs:
+            out[image.name] = (0, float("nan"), float("nan"))
+            continue
+        xy = np.array([o[0] for o in obs], np.float64)
+        X = np.array([o[1].xyz for o in obs], np.float64)
+        T = image.cam_from_world().matrix()
+        Xc = X @ T[:, :3].T + T[:, 3]
+        K = image.camera.calibration_matrix()
+        uv = Xc @ K.T
+        uv = uv[:, :2] / uv[:, 2:3]
+        err = np.linalg.norm(uv - xy, axis=1)
+        track = np.array([o[1].track.length() for o in obs], np.float64)
+        out[image.name] = (len(obs), float(err.mean()), float(track.mean()))
+    return out
+
+
+def mapping_options(opts: SfmOptions):
+    """pycolmap.IncrementalPipelineOptions of `opts` (mapping and its bundle adjustments)."""
+    import pycolmap
+
+    mapping = pycolmap.IncrementalPipelineOptions(
+        num_threads=opts.num_threads, random_seed=opts.seed, extract_colors=False,
+        min_model_size=opts.min_model_size, min_num_matches=opts.min_num_inliers,
+        ba_refine_focal_length=opts.refine_intrinsics, ba_refine_principal_point=opts.refine_intrinsics,
+        ba_refine_extra_params=False)
+    mapping.mapper.abs_pose_refine_focal_length = False
+    mapping.mapper.abs_pose_refine_extra_params = False
+    mapping.mapper.init_min_tri_angle = opts.init_min_tri_angle_deg
+    mapping.mapper.init_min_num_inliers = opts.init_min_num_inliers
+    mapping.mapper.abs_pose_min_num_inliers = opts.abs_pose_min_num_inliers
+    mapping.use_prior_position = opts.position_priors
+    mapping.use_robust_loss_on_prior_position = True
+    mapping.mapper.init_max_error = opts.max_error_px
+    mapping.mapper.filter_max_reproj_error = opts.max_error_px
+    mapping.mapper.abs_pose_max_error = 3 * opts.max_error_px
+    mapping.triangulation.merge_max_reproj_error = opts.max_error_px
+    mapping.triangulation.complete_max_reproj_error = opts.max_error_px
+    mapping.mapper.num_threads = opts.num_threads
+    mapping.mapper.random_seed = opts.seed
+    return mapping
+
+
 def reconstruct(image_root: str | Path, images: Sequence[SfmImage], work_dir: str | Path,
                 opts: SfmOptions | None = None) -> SfmResult:
     """Run the SfM of `images` (paths relative to `image_root`) in `work_dir` (recreated).
@@ -249,33 +319,51 @@ def reconstruct(image_root: str | Path, images: Sequence[SfmImage], work_dir: st
         timings["match"] = time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        mapping = pycolmap.IncrementalPipelineOptions(
-            num_threads=opts.num_threads, random_seed=opts.seed, extract_colors=False,
-            min_model_size=opts.min_model_size, min_num_matches=opts.min_num_inliers,
-            ba_refine_focal_length=False, ba_refine_principal_point=False, ba_refine_extra_params=False)
-        mapping.mapper.abs_pose_refine_focal_length = False
-        mapping.mapper.abs_pose_refine_extra_params = False
-        mapping.mapper.init_min_tri_angle = opts.init_min_tri_angle_deg
-        mapping.mapper.init_min_num_inliers = opts.init_min_num_inliers
-        mapping.mapper.abs_pose_min_num_inliers = opts.abs_pose_min_num_inliers
-        mapping.use_prior_position = opts.position_priors
-        mapping.use_robust_loss_on_prior_position = True
-        mapping.mapper.init_max_error = opts.max_error_px
-        mapping.mapper.filter_max_reproj_error = opts.max_error_px
-        mapping.mapper.abs_pose_max_error = 3 * opts.max_error_px
-        mapping.triangulation.merge_max_reproj_error = opts.max_error_px
-        mapping.triangulation.complete_max_reproj_error = opts.max_error_px
-        mapping.mapper.num_threads = opts.num_threads
-        mapping.mapper.random_seed = opts.seed
+        mapping = mapping_options(opts)
         (work / "models").mkdir()
         models = pycolmap.incremental_mapping(db_path, root, work / "models", mapping)
         timings["map"] = time.perf_counter() - t0
 
-    if not models:
-        return SfmResult({}, None, float("nan"), 0, 0, len(pairs), n_verified, timings)
-    rec = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+        if not models:
+            return SfmResult({}, None, float("nan"), 0, 0, len(pairs), n_verified, timings)
+        rec = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
+        if opts.final_ba != "none":
+            t0 = time.perf_counter()
+            final_bundle_adjustment(rec, db_path, mapping, opts)
+            timings["final_ba"] = time.perf_counter() - t0
     return SfmResult(model_poses(rec), rec, float(rec.compute_mean_reprojection_error()), int(rec.num_points3D()),
-                     len(models), len(pairs), n_verified, timings)
+                     len(models), len(pairs), n_verified, timings, image_quality(rec))
+
+
+def final_bundle_adjustment(rec, db_path: Path, mapping, opts: SfmOptions) -> None:
+    """Global bundle adjustment of `rec` in place, to convergence (`SfmOptions.final_ba`)."""
+    import pycolmap
+
+    ba = mapping.get_global_bundle_adjustment()
+    ba.refine_focal_length = ba.refine_principal_point = opts.refine_intrinsics
+    ba.refine_extra_params = False
+    solver = ba.ceres.solver_options
+    solver.max_num_iterations = opts.final_ba_iterations
+    solver.function_tolerance, solver.gradient_tolerance, solver.parameter_tolerance = 1e-12, 1e-12, 1e-12
+    solver.num_threads = opts.num_threads
+    config = pycolmap.BundleAdjustmentConfig()
+    for image_id, image in rec.images.items():
+        if image.has_pose:
+            config.add_image(image_id)
+    if opts.final_ba == "priors" and opts.position_priors:
+        db = pycolmap.Database.open(db_path)
+        try:
+            priors = db.read_all_pose_priors()
+        finally:
+            db.close()
+        prior_opts = pycolmap.PosePriorBundleAdjustmentOptions()
+        prior_opts.ceres.prior_position_loss_function_type = pycolmap.LossFunctionType.CAUCHY
+        prior_opts.ceres.prior_position_loss_scale = mapping.prior_position_loss_scale
+        adjuster = pycolmap.create_pose_prior_bundle_adjuster(ba, prior_opts, config, priors, rec)
+    else:
+        config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+        adjuster = pycolmap.create_default_bundle_adjuster(ba, config, rec)
+    adjuster.solve()
 
 
 def _check_database(db_path: Path, images: Sequence[SfmImage]) -> None:

@@ -210,3 +210,93 @@ def test_colmap_principal_point_convention():
     K[0, 1] = 1.0
     with pytest.raises(Exception, match="skew"):
         colmap_camera_params(K)
+
+
+# --------------------------------------------------------------------------- accuracy of near pairs
+# measured on the CI world with the defaults (docs/lift.md), plus about 30 % headroom for
+# other machines' COLMAP / BLAS builds
+NEAR_ROT_MEDIAN_DEG, NEAR_ROT_P90_DEG = 0.075, 0.17
+NEAR_T_MEDIAN_M, NEAR_T_P90_M = 0.023, 0.05
+
+
+def _near_pair_errors(poses: np.ndarray, truth: np.ndarray, near_m: float = 5.0) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation (deg) / translation (m) errors of cam2_from_cam1 over pairs whose true centres are
+    within `near_m` and whose optical axes differ by less than 90° (like released pairs;
+    benchmarks/bench_lift.py --ablation measures the same)."""
+    i, j = np.triu_indices(len(poses), 1)
+    c, ax = camera_center(truth), truth[:, 2, :3]
+    keep = (np.linalg.norm(c[i] - c[j], axis=-1) <= near_m) & ((ax[i] * ax[j]).sum(-1) > 0)
+    i, j = i[keep], j[keep]
+    rel, gt = relative_pose(poses[i], poses[j]), relative_pose(truth[i], truth[j])
+    return rotation_error_deg(rel[:, :3, :3], gt[:, :3, :3]), np.linalg.norm(rel[:, :3, 3] - gt[:, :3, 3], axis=-1)
+
+
+def test_near_pairs_meet_the_measured_accuracy_bound(world_root, lifted_dir):
+    """The default lift of the CI world, on pairs like released ones: the bounds are the values
+    measured in docs/lift.md ("What limits the lift's accuracy") with about 30 % headroom."""
+    truth = _truth(world_root)
+    for scene in _scenes(lifted_dir):
+        _, images = lift.load_lifted(lifted_dir, scene)
+        inl = [im for im in images if im.inlier]
+        rot, tr = _near_pair_errors(np.stack([im.cam_from_world for im in inl]),
+                                    np.stack([truth[im.filename] for im in inl]))
+        assert len(rot) > 1000
+        print(f"\n{scene}: {len(rot)} near pairs, rotation median {np.median(rot):.4f}° p90 "
+              f"{np.percentile(rot, 90):.4f}°, translation median {100 * np.median(tr):.2f} cm p90 "
+              f"{100 * np.percentile(tr, 90):.2f} cm")
+        assert np.median(rot) < NEAR_ROT_MEDIAN_DEG and np.percentile(rot, 90) < NEAR_ROT_P90_DEG
+        assert np.median(tr) < NEAR_T_MEDIAN_M and np.percentile(tr, 90) < NEAR_T_P90_M
+
+
+def test_per_image_sfm_quality_is_recorded(lifted_dir):
+    from rubik_dataset.builder.sfm import SfmOptions
+
+    for scene in _scenes(lifted_dir):
+        _, images = lift.load_lifted(lifted_dir, scene)
+        for im in images:
+            if not im.registered:
+                assert im.sfm_points is None and im.sfm_reproj_px is None and im.sfm_track_length is None
+                continue
+            assert im.sfm_points > 0 and im.sfm_track_length >= 2
+            assert 0 < im.sfm_reproj_px < SfmOptions().max_error_px
+        # the table carries the columns with their documented types
+        t = pq.read_table(lifted_dir / scene / lift.POSES_FILE)
+        assert {c: str(t.schema.field(c).type) for c in lift.QUALITY_COLUMNS} == {
+            "sfm_points": "int32", "sfm_reproj_px": "double", "sfm_track_length": "double"}
+
+
+def test_accuracy_knobs_are_keyed_and_checked():
+    from rubik_dataset.errors import ConfigError
+
+    base = lift.LiftConfig().config_key
+    keys = {base}
+    for over in ({"final_ba": "none" if lift.LiftConfig().sfm.final_ba != "none" else "free"},
+                 {"final_ba": "priors"}, {"final_ba_iterations": 7}, {"refine_intrinsics": True},
+                 {"prior_sigma_xy_m": 0.5}, {"max_num_features": 333}):
+        k = lift.LiftConfig.from_dict(over).config_key
+        assert k not in keys, over
+        keys.add(k)
+    with pytest.raises(ConfigError, match="final_ba"):
+        lift.LiftConfig.from_dict({"final_ba": "sometimes"})
+    with pytest.raises(ConfigError, match="final_ba_iterations"):
+        lift.LiftConfig.from_dict({"final_ba_iterations": 0})
+
+
+def test_final_bundle_adjustment_keeps_a_converged_model(lifted_dir):
+    """A free final BA of the kept model (a few iterations) keeps every image, does not raise the
+    reprojection error and moves the cameras by far less than the lift's error."""
+    import pycolmap
+
+    from rubik_dataset.builder.sfm import SfmOptions, final_bundle_adjustment, mapping_options, model_poses
+
+    scene = _scenes(lifted_dir)[0]
+    stats, _ = lift.load_lifted(lifted_dir, scene)
+    rec = pycolmap.Reconstruction(lifted_dir / scene / "colmap")
+    before, err0 = model_poses(rec), rec.compute_mean_reprojection_error()
+    opts = SfmOptions(final_ba="free", final_ba_iterations=5, num_threads=2)
+    final_bundle_adjustment(rec, None, mapping_options(opts), opts)
+    after = model_poses(rec)
+    assert set(after) == set(before)
+    assert rec.compute_mean_reprojection_error() <= err0 + 1e-6
+    moved = [np.linalg.norm(camera_center(after[f]) - camera_center(before[f])) * stats["scale"] for f in before]
+    assert np.median(moved) < 0.01
