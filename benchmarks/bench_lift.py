@@ -5,6 +5,7 @@
     python benchmarks/bench_lift.py --test-preset --scenes 1 --ablation            # every variant below
     python benchmarks/bench_lift.py --test-preset --scenes 1 --ablation --variants default,priors-off
     python benchmarks/bench_lift.py --test-preset --scenes 1 --ablation --set prior_sigma_xy_m=0.1
+    python benchmarks/bench_lift.py --test-preset --scenes 1 --ablation --base final_ba=none   # the old defaults
 
 Prints, per scene, the SfM/alignment wall time, images per second, registered and
 inlier counts and the median rotation / camera-centre errors against the world's
@@ -48,6 +49,11 @@ EXHAUSTIVE = {"sequential_overlap": 100_000, "spatial_neighbors": 100_000, "spat
 # name -> LiftConfig overrides (flat keys, see LiftConfig.from_dict); "default" is the current defaults
 VARIANTS: dict[str, dict] = {
     "default": {},
+    # the final robust bundle adjustment (default: free, Cauchy at 0.5 px)
+    "final-ba-none": {"final_ba": "none"},  # the defaults before issue 18.4
+    "final-ba-trivial": {"final_ba_loss": "trivial"},
+    "final-ba-cauchy-1px": {"final_ba_loss_scale_px": 1.0},
+    "final-ba-cauchy-0.25px": {"final_ba_loss_scale_px": 0.25},
     # SfM image resolution and features (the world's images are smaller than max_image_size)
     "octave0": {"first_octave": 0},
     "features-2048": {"max_num_features": 2048},
@@ -57,13 +63,11 @@ VARIANTS: dict[str, dict] = {
     "exhaustive": EXHAUSTIVE,
     # two-view / mapping reprojection thresholds
     "max-error-2px": {"max_error_px": 2.0},
-    # bundle adjustment: position priors and their weight, intrinsics, a final global BA
+    # bundle adjustment during mapping: position priors and their weight, intrinsics
     "priors-off": {"position_priors": False},
     "prior-sigma-0.1": {"prior_sigma_xy_m": 0.1, "prior_sigma_z_m": 0.5},
     "prior-sigma-0.3": {"prior_sigma_xy_m": 0.3, "prior_sigma_z_m": 1.0},
     "refine-intrinsics": {"refine_intrinsics": True},
-    "final-ba": {"final_ba": "priors"},
-    "final-ba-free": {"final_ba": "free"},
     # the final Sim(3) (re-aligns the default reconstruction)
     "sim3-threshold-0.3": {"inlier_threshold_m": 0.3},
     "sim3-3d": {"vertical": "3d"},
@@ -133,7 +137,8 @@ def _realign(root: Path, base_out: Path, conf: lift.LiftConfig) -> tuple[dict, l
     return res
 
 
-def ablation(root: Path, work: Path, names: list[str], extra: dict, threads: int, near_m: float) -> list[dict]:
+def ablation(root: Path, work: Path, names: list[str], extra: dict, threads: int, near_m: float,
+             base: dict | None = None) -> list[dict]:
     truth = read_truth(root)
     variants = {n: VARIANTS[n] for n in names}
     if extra:
@@ -142,12 +147,12 @@ def ablation(root: Path, work: Path, names: list[str], extra: dict, threads: int
     base_out = work / "ablation" / "default"
     base_stats = None
     for name, over in variants.items():
-        conf = lift.LiftConfig.from_dict({"num_threads": threads, **over})
+        conf = lift.LiftConfig.from_dict({"num_threads": threads, **(base or {}), **over})
         per_scene = []
         if _sim3_only(over):
             if base_stats is None:
-                base_stats = lift.main(root, base_out, conf=lift.LiftConfig.from_dict({"num_threads": threads}),
-                                       progress=False)
+                base_stats = lift.main(root, base_out, progress=False, refresh=True,
+                                       conf=lift.LiftConfig.from_dict({"num_threads": threads, **(base or {})}))
             wall = 0.0
             for scene, (a, images, dt) in _realign(root, base_out, conf).items():
                 wall += base_stats[scene]["wall_s"] - base_stats[scene].get("align_s", 0.0) + dt
@@ -158,7 +163,7 @@ def ablation(root: Path, work: Path, names: list[str], extra: dict, threads: int
             out = work / "ablation" / name
             # a variant already lifted with the same settings into `work` is read back, with its
             # recorded wall time (`--work` keeps a partial ablation resumable)
-            stats = lift.main(root, out, conf=conf, progress=False)
+            stats = lift.main(root, out, conf=conf, progress=False, refresh=True)
             wall = sum(st["wall_s"] for st in stats.values())
             if name == "default":
                 base_stats = stats
@@ -248,6 +253,8 @@ def main():
     p.add_argument("--variants", default=None, help=f"comma-separated subset of {', '.join(VARIANTS)}")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="an extra 'custom' variant (flat LiftConfig keys, JSON values)")
+    p.add_argument("--base", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="overrides under every variant (e.g. final_ba=none: the variants of the old defaults)")
     p.add_argument("--near-m", type=float, default=5.0, help="near pairs: true centres within this distance")
     p.add_argument("--json", type=Path, default=None, help="write the ablation rows here")
     p.add_argument("--world", type=Path, default=None,
@@ -269,7 +276,7 @@ def main():
             names = ["default"] + [n for n in names if n != "default"]
         print(f"near pairs: true centres within {a.near_m} m, optical axes < 90° apart; errors of cam2_from_cam1")
         print(HEADER, flush=True)
-        rows = ablation(root, work, names, _parse_set(a.set), a.threads, a.near_m)
+        rows = ablation(root, work, names, _parse_set(a.set), a.threads, a.near_m, _parse_set(a.base))
         if a.json:
             a.json.write_text(json.dumps(rows, indent=1))
         return

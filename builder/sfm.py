@@ -8,6 +8,11 @@ as robust position priors in bundle adjustment (σ 3 cm in xy, 20 cm in z), larg
 model kept. Without the priors the six per-channel chains, linked only by the
 narrow overlap of neighbouring cameras, bend against each other by ~1° on the
 embedded world; with them the model's internal rotation error drops to ~0.2°.
+Then one more global bundle adjustment of the kept model with a robust (Cauchy,
+0.5 px) loss on the reprojection errors (`final_bundle_adjustment`): COLMAP's global
+BA is least squares over observations up to `max_error_px`, and the heavy tail of
+those errors, not the priors, the pairs or the feature count, limited the relative
+poses (docs/lift.md, "What limits the lift's accuracy").
 
 Pixel convention: the project (SPEC §1) puts the centre of the top-left pixel at
 (0, 0); COLMAP puts it at (0.5, 0.5). The only place this matters here is the
@@ -30,7 +35,8 @@ from rubik_dataset.geometry import camera_center
 from rubik_dataset.images import check_complete, read_bytes
 
 COLMAP_PIXEL_OFFSET = 0.5  # COLMAP pixel-centre convention (top-left centre at (0.5, 0.5))
-FINAL_BA_MODES = ("none", "priors", "free")  # SfmOptions.final_ba
+FINAL_BA_MODES = ("none", "free")  # SfmOptions.final_ba
+FINAL_BA_LOSSES = ("trivial", "soft_l1", "huber", "cauchy")  # SfmOptions.final_ba_loss
 
 
 class SfmImage(Protocol):
@@ -73,11 +79,15 @@ class SfmOptions:
     # refine the focal lengths and principal points in bundle adjustment (a diagnostic: the
     # nuScenes calibration is trusted, and a shared per-channel camera absorbs little)
     refine_intrinsics: bool = False
-    # one more global bundle adjustment of the kept model after mapping, run to convergence:
-    # "none"; "priors" (with the position priors, as in mapping); "free" (reprojection only,
-    # gauge fixed by two cameras: the chains tied by the priors during mapping stay tied, and the
-    # planar centres' few-cm errors no longer pull individual cameras)
-    final_ba: str = "none"
+    # one more global bundle adjustment of the kept model after mapping, run to convergence with a
+    # robust loss on the reprojection errors (COLMAP's global BA uses a squared loss, so the
+    # observations it keeps up to max_error_px pull the poses): "none" or "free" (reprojection
+    # only, gauge fixed by two cameras; the chains tied by the priors during mapping stay tied).
+    # On the CI world a free Cauchy BA at 0.5 px cuts the relative rotation error of near pairs
+    # from 0.057° to 0.032° (docs/lift.md)
+    final_ba: str = "free"
+    final_ba_loss: str = "cauchy"  # "trivial", "soft_l1", "huber", "cauchy"
+    final_ba_loss_scale_px: float = 0.5  # where the loss turns robust, pixels
     final_ba_iterations: int = 100  # Ceres iterations of the final bundle adjustment
     num_threads: int = 2
     device: str = "auto"  # "auto" (CUDA when pycolmap has it), "cpu", "cuda"
@@ -87,6 +97,10 @@ class SfmOptions:
     def __post_init__(self):
         if self.final_ba not in FINAL_BA_MODES:
             raise ConfigError(f"SfmOptions.final_ba={self.final_ba!r}: expected one of {FINAL_BA_MODES}")
+        if self.final_ba_loss not in FINAL_BA_LOSSES:
+            raise ConfigError(f"SfmOptions.final_ba_loss={self.final_ba_loss!r}: expected one of {FINAL_BA_LOSSES}")
+        if not self.final_ba_loss_scale_px > 0:
+            raise ConfigError(f"SfmOptions.final_ba_loss_scale_px={self.final_ba_loss_scale_px}: must be > 0")
         if self.final_ba_iterations < 1:
             raise ConfigError(f"SfmOptions.final_ba_iterations={self.final_ba_iterations}: must be >= 1")
 
@@ -329,19 +343,23 @@ def reconstruct(image_root: str | Path, images: Sequence[SfmImage], work_dir: st
         rec = max(models.values(), key=lambda r: (r.num_reg_images(), r.num_points3D()))
         if opts.final_ba != "none":
             t0 = time.perf_counter()
-            final_bundle_adjustment(rec, db_path, mapping, opts)
+            final_bundle_adjustment(rec, mapping, opts)
             timings["final_ba"] = time.perf_counter() - t0
     return SfmResult(model_poses(rec), rec, float(rec.compute_mean_reprojection_error()), int(rec.num_points3D()),
                      len(models), len(pairs), n_verified, timings, image_quality(rec))
 
 
-def final_bundle_adjustment(rec, db_path: Path, mapping, opts: SfmOptions) -> None:
-    """Global bundle adjustment of `rec` in place, to convergence (`SfmOptions.final_ba`)."""
+def final_bundle_adjustment(rec, mapping, opts: SfmOptions) -> None:
+    """Global bundle adjustment of `rec` in place (`SfmOptions.final_ba`): every posed image,
+    reprojection errors only under `final_ba_loss`, the gauge fixed by two cameras, the
+    intrinsics fixed unless `refine_intrinsics`; `mapping` gives the remaining BA options."""
     import pycolmap
 
     ba = mapping.get_global_bundle_adjustment()
     ba.refine_focal_length = ba.refine_principal_point = opts.refine_intrinsics
     ba.refine_extra_params = False
+    ba.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, opts.final_ba_loss.upper())
+    ba.ceres.loss_function_scale = opts.final_ba_loss_scale_px
     solver = ba.ceres.solver_options
     solver.max_num_iterations = opts.final_ba_iterations
     solver.function_tolerance, solver.gradient_tolerance, solver.parameter_tolerance = 1e-12, 1e-12, 1e-12
@@ -350,20 +368,10 @@ def final_bundle_adjustment(rec, db_path: Path, mapping, opts: SfmOptions) -> No
     for image_id, image in rec.images.items():
         if image.has_pose:
             config.add_image(image_id)
-    if opts.final_ba == "priors" and opts.position_priors:
-        db = pycolmap.Database.open(db_path)
-        try:
-            priors = db.read_all_pose_priors()
-        finally:
-            db.close()
-        prior_opts = pycolmap.PosePriorBundleAdjustmentOptions()
-        prior_opts.ceres.prior_position_loss_function_type = pycolmap.LossFunctionType.CAUCHY
-        prior_opts.ceres.prior_position_loss_scale = mapping.prior_position_loss_scale
-        adjuster = pycolmap.create_pose_prior_bundle_adjuster(ba, prior_opts, config, priors, rec)
-    else:
-        config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
-        adjuster = pycolmap.create_default_bundle_adjuster(ba, config, rec)
+    config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
+    adjuster = pycolmap.create_default_bundle_adjuster(ba, config, rec)
     adjuster.solve()
+    rec.update_point_3d_errors()  # the points' stored errors (mean_reprojection_error) are the mapper's
 
 
 def _check_database(db_path: Path, images: Sequence[SfmImage]) -> None:

@@ -215,8 +215,10 @@ def test_colmap_principal_point_convention():
 # --------------------------------------------------------------------------- accuracy of near pairs
 # measured on the CI world with the defaults (docs/lift.md), plus about 30 % headroom for
 # other machines' COLMAP / BLAS builds
-NEAR_ROT_MEDIAN_DEG, NEAR_ROT_P90_DEG = 0.075, 0.17
-NEAR_T_MEDIAN_M, NEAR_T_P90_M = 0.023, 0.05
+# (measured 0.032° / 0.086° and 1.08 cm / 2.9 cm; the defaults before the final robust bundle
+# adjustment gave 0.057° / 0.125° and 1.72 cm / 3.78 cm)
+NEAR_ROT_MEDIAN_DEG, NEAR_ROT_P90_DEG = 0.042, 0.115
+NEAR_T_MEDIAN_M, NEAR_T_P90_M = 0.014, 0.038
 
 
 def _near_pair_errors(poses: np.ndarray, truth: np.ndarray, near_m: float = 5.0) -> tuple[np.ndarray, np.ndarray]:
@@ -271,13 +273,18 @@ def test_accuracy_knobs_are_keyed_and_checked():
     base = lift.LiftConfig().config_key
     keys = {base}
     for over in ({"final_ba": "none" if lift.LiftConfig().sfm.final_ba != "none" else "free"},
-                 {"final_ba": "priors"}, {"final_ba_iterations": 7}, {"refine_intrinsics": True},
+                 {"final_ba_loss": "huber"}, {"final_ba_loss_scale_px": 1.0}, {"final_ba_iterations": 7},
+                 {"refine_intrinsics": True},
                  {"prior_sigma_xy_m": 0.5}, {"max_num_features": 333}):
         k = lift.LiftConfig.from_dict(over).config_key
         assert k not in keys, over
         keys.add(k)
     with pytest.raises(ConfigError, match="final_ba"):
         lift.LiftConfig.from_dict({"final_ba": "sometimes"})
+    with pytest.raises(ConfigError, match="final_ba_loss"):
+        lift.LiftConfig.from_dict({"final_ba_loss": "l2"})
+    with pytest.raises(ConfigError, match="final_ba_loss_scale_px"):
+        lift.LiftConfig.from_dict({"final_ba_loss_scale_px": 0.0})
     with pytest.raises(ConfigError, match="final_ba_iterations"):
         lift.LiftConfig.from_dict({"final_ba_iterations": 0})
 
@@ -294,7 +301,7 @@ def test_final_bundle_adjustment_keeps_a_converged_model(lifted_dir):
     rec = pycolmap.Reconstruction(lifted_dir / scene / "colmap")
     before, err0 = model_poses(rec), rec.compute_mean_reprojection_error()
     opts = SfmOptions(final_ba="free", final_ba_iterations=5, num_threads=2)
-    final_bundle_adjustment(rec, None, mapping_options(opts), opts)
+    final_bundle_adjustment(rec, mapping_options(opts), opts)
     after = model_poses(rec)
     assert set(after) == set(before)
     assert rec.compute_mean_reprojection_error() <= err0 + 1e-6
