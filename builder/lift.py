@@ -1,7 +1,8 @@
 """Stage: lift nuScenes' planar poses to metric 6-DoF (paper §3.1).
 
-Per scene: pycolmap SfM of every camera image (`sfm.py`), then a robust Sim(3)
-from the reconstruction to the planar nuScenes camera centres, with ground-plane
+Per scene: pycolmap SfM of every camera image (`sfm.py`, ending with a robust global
+bundle adjustment), then a robust Sim(3) from the reconstruction to the planar
+nuScenes camera centres, with ground-plane
 residuals, the calibrated mount heights for the vertical and the planar camera
 orientations for the tilt (`sim3.py`). Images whose ground residual is below
 1 m are inliers; only they are used downstream. A scene whose fit is degenerate,
@@ -400,7 +401,8 @@ def main(
 def configure_cli(parser: argparse.ArgumentParser) -> None:
     parser.description = (
         "Lift nuScenes' planar poses to metric 6-DoF per scene: pycolmap SfM with the calibrated intrinsics "
-        "fixed, then an LO-RANSAC Sim(3) to the planar camera centres (ground-plane residuals, 1 m inliers). "
+        "fixed and a final robust (Cauchy) bundle adjustment, "
+        "then an LO-RANSAC Sim(3) to the planar camera centres (ground-plane residuals, 1 m inliers). "
         "Scenes already lifted with the same settings are skipped."
     )
     parser.epilog = (
