@@ -1,8 +1,12 @@
 """Scene plans of the embedded world: the drive, the camera timestamps and file names.
 
 A plan is everything about a scene except its pixels: the world (geometry), the
-ego's route and speed, the 12 Hz camera frames with their planar (nuScenes-style)
-and true ego poses, keyframes at 2 Hz, and the nuScenes file names.
+ego's route and speed profile (it brakes to a stop at the first intersection, waits
+a few seconds and drives off through the turn), the traffic, the 12 Hz camera
+frames with their planar (nuScenes-style) and true ego poses, keyframes at 2 Hz,
+and the nuScenes file names. A scene's time window ends just after the first turn,
+so short windows see the turn and longer ones reach back into the stop (where
+frames have zero baseline, as when a nuScenes car waits at a light).
 """
 from __future__ import annotations
 
@@ -13,6 +17,7 @@ import numpy as np
 
 from rubik_dataset.conventions import CAMERA_CHANNELS
 from rubik_dataset.world import scene as W
+from rubik_dataset.world import traffic as TR
 from rubik_dataset.world.rig import RIG
 
 BAD_WEATHER_EVERY = 3  # scene i with i % 3 == 2 is rainy or at night (exercises the weather filter)
@@ -20,6 +25,61 @@ BAD_WEATHER_EVERY = 3  # scene i with i % 3 == 2 is rainy or at night (exercises
 # Scale of the terrain's bumps (m): the true camera heights, pitch and roll deviate from
 # nuScenes' planar poses by about this much / 1-2 degrees.
 TERRAIN_AMPLITUDE_M = 0.15
+
+# The ego's front bumper is this far ahead of its origin (the rear axle); it stops with the
+# bumper just behind the painted stop line.
+FRONT_OVERHANG_M = 3.7
+STOP_LINE_M = W.ROAD_HALF + 4.2  # the stop line's far edge, from the cross street's centre line
+
+
+@dataclass(frozen=True)
+class Drive:
+    """Arc length along the route over time (t in s, 0 when the ego comes to rest): cruise at
+    `speed`, brake at `decel` to rest at `s_stop`, wait `wait` s, accelerate at `accel` back
+    to `speed`. Pure kinematics, vectorised."""
+
+    s_stop: float
+    speed: float
+    decel: float
+    accel: float
+    wait: float
+
+    def s(self, t) -> np.ndarray:
+        t = np.asarray(t, float)
+        v, tb, ta = self.speed, self.speed / self.decel, self.speed / self.accel
+        before = np.where(t < -tb, self.s_stop - v * tb / 2 + v * (t + tb), self.s_stop - self.decel * t * t / 2)
+        u = t - self.wait
+        after = np.where(u < ta, self.s_stop + self.accel * u * u / 2, self.s_stop + v * ta / 2 + v * (u - ta))
+        return np.where(t < 0, before, np.where(u < 0, self.s_stop, after))
+
+    def time_at(self, s: float) -> float:
+        """First time after the stop at which the ego reaches arc length s (> s_stop)."""
+        v, ta = self.speed, self.speed / self.accel
+        ds = s - self.s_stop
+        if ds <= v * ta / 2:
+            return self.wait + float(np.sqrt(2 * ds / self.accel))
+        return self.wait + ta + (ds - v * ta / 2) / v
+
+
+def stop_arc_length(world: W.World) -> float:
+    """Where the ego's rear axle rests before the first intersection: bumper behind the stop line."""
+    _, s0, _, p0, heading = world.route.pieces[0]
+    s_arc = world.route.pieces[1][1]
+    a_xy, _ = world.route.pose(np.array([s_arc]))
+    f = np.array([np.cos(heading), np.sin(heading)])
+    along_x = abs(f[0]) > 0.5
+    lines = world.xs if along_x else world.ys
+    c = float(a_xy[0, 0] if along_x else a_xy[0, 1])
+    cross = float(lines[np.argmin(np.abs(lines - c))])  # the cross street's centre line
+    to_cross = (cross - c) * (f[0] if along_x else f[1])
+    return s_arc + to_cross - STOP_LINE_M - FRONT_OVERHANG_M
+
+
+def make_drive(world: W.World, rng: np.random.Generator, speed: float | None = None) -> Drive:
+    v = float(speed if speed is not None else rng.uniform(6.0, 9.0))
+    return Drive(stop_arc_length(world), v, float(rng.uniform(1.8, 2.6)), float(rng.uniform(1.2, 1.8)),
+                 float(rng.uniform(2.5, 5.0)))
+
 
 @dataclass
 class Frame:
@@ -44,6 +104,14 @@ class ScenePlan:
     sample_times: list[int]
     frames: list[Frame]
     world: W.World
+    drive: Drive
+    t_first: float              # the first frame's time on the drive's clock (s; 0 = the ego comes to rest)
+
+    def ego_true_at(self, time_us: int) -> np.ndarray:
+        """world_from_ego_true (4×4) at any time (e.g. inside a frame's exposure, for motion blur)."""
+        s = self.drive.s(np.array([self.t_first + (int(time_us) - self.sample_times[0]) / 1e6]))
+        xy, yaw = self.world.route.pose(s)
+        return W.ego_on_terrain(self.world.terrain, xy, yaw)[0]
 
 
 def _weather(i: int) -> str:
@@ -60,19 +128,23 @@ def plan_scene(i: int, seed: int, duration: float, fps: int, keyframe_hz: float,
     weather = weather or _weather(i)
     world = W.make_world(world_seed, terrain_amplitude=terrain_amplitude, weather=weather)
     rng = np.random.default_rng(np.random.SeedSequence([world_seed, 0x74726A]))
-    v = float(speed if speed is not None else rng.uniform(6.0, 9.0))
+    drive = make_drive(world, rng, speed)
     if fps % keyframe_hz:
         raise ValueError(f"fps={fps} must be a multiple of keyframe_hz={keyframe_hz}")
     step = int(round(fps / keyframe_hz))
     n_frames = int(round(duration * fps)) + 1
-    travel = v * (n_frames - 1) / fps
-    if travel > world.route.length - 1.0:
-        raise ValueError(f"duration={duration} s at {v:.1f} m/s needs {travel:.0f} m but the route of scene {i} is "
-                         f"{world.route.length:.0f} m long; use a shorter --duration")
-    s_start = float(np.clip(world.route.corner_s[0] - 0.5 * travel, 0.0, world.route.length - travel))
+    # the window ends 0.25 s after the first turn (the frames' times relative to the stop)
+    arc = world.route.pieces[1]
+    t_end = drive.time_at(arc[1] + arc[2]) + 0.25
+    t_first = t_end - (n_frames - 1) / fps
+    s_first, s_last = (float(x) for x in drive.s(np.array([t_first, t_end + 0.05])))
+    if s_first < 0.0 or s_last > world.route.length - 1.0:
+        raise ValueError(f"duration={duration} s needs {s_last - s_first:.0f} m of the route of scene {i} "
+                         f"before and through its first turn, which has {world.route.length:.0f} m in all; "
+                         "use a shorter --duration")
     # Level the ground under the frames this scene drives: zero mean ego height and zero
     # mean pitch/roll, so that the planar ego poses are unbiased over the scene.
-    s_all = s_start + v * (np.arange(n_frames) / fps)
+    s_all = drive.s(t_first + np.arange(n_frames) / fps)
     world = W.make_world(world_seed, terrain_amplitude=terrain_amplitude, weather=weather,
                          level_poses=world.route.pose(s_all))
     t0 = 1534567890000000 + (seed * 97 + i) * 3_600_000_000  # µs; scenes one hour apart
@@ -84,7 +156,7 @@ def plan_scene(i: int, seed: int, duration: float, fps: int, keyframe_hz: float,
     for ch in CAMERA_CHANNELS:
         offset = RIG[ch][6]
         ts = np.array([t0 + frame_us[k] + offset for k in range(n_frames)])
-        s = s_start + v * (ts - t0) / 1e6
+        s = drive.s(t_first + (ts - t0) / 1e6)
         xy, yaw = world.route.pose(s)
         planar = W.planar_ego(xy, yaw)
         true = W.ego_on_terrain(world.terrain, xy, yaw)
@@ -96,11 +168,16 @@ def plan_scene(i: int, seed: int, duration: float, fps: int, keyframe_hz: float,
     for f in frames:  # sweeps after the last keyframe belong to the last sample
         f.sample_index = min(f.sample_index, len(sample_times) - 1)
     frames.sort(key=lambda f: (f.timestamp, f.channel))
+    # traffic, checked against the ego's path at 20 Hz over the window (plus the rig's trigger spread)
+    t_check = np.arange(0.0, (n_frames - 1) / fps + 0.1, 0.05)
+    xy, yaw = world.route.pose(drive.s(t_first + t_check))
+    world.traffic = TR.make_traffic(world, np.random.default_rng(np.random.SeedSequence([world_seed, 0x6D6F76])),
+                                    xy, yaw, t_check, t0)
     turn = world.route.pieces[1][-1]
     parts = {"rain": ["Rain"], "night": ["Night"], "overcast": ["Overcast"]}.get(weather, [])
-    parts += ["parked cars", f"turn {'left' if turn > 0 else 'right'} at intersection", "buildings",
-              "trees", "street lights"]
+    parts += ["parked cars", "moving traffic"] + (["wait at intersection"] if t_first < drive.wait else [])
+    parts += [f"turn {'left' if turn > 0 else 'right'} at intersection", "buildings", "trees", "street lights"]
     description = ", ".join(parts)
     description = description[0].upper() + description[1:]
     return ScenePlan(i, f"synth-{i:04d}", world_seed, weather, description, logfile, f"{when:%Y-%m-%d}",
-                     sample_times, frames, world)
+                     sample_times, frames, world, drive, t_first)

@@ -24,6 +24,7 @@ class Hit:
     mat: torch.Tensor      # (R,) material id
     seed: torch.Tensor     # (R,) object texture seed
     anchor: torch.Tensor   # (R, 3) object reference corner (facade texture origin)
+    size: torch.Tensor     # (R, 3) object extent: box hi - lo, (r, r, height) of a cylinder, (r, r, r) of a sphere
 
 
 def _t(a, like: torch.Tensor, dtype=None):
@@ -116,7 +117,7 @@ def _cull_bounds(p: Primitives):
 
 def _keep_closer(best, rows, new) -> None:
     """In place: where a new hit distance is smaller, take the new (t, normal, material,
-    seed, anchor) of those `rows`; `best` and `new` are such 5-tuples of tensors."""
+    seed, anchor, size) of those `rows`; `best` and `new` are such 6-tuples of tensors."""
     closer = new[0] < best[0][rows]
     for b, n in zip(best, new):
         mask = closer[:, None] if b.dim() == 2 else closer
@@ -148,14 +149,15 @@ def intersect(
     mat = torch.full((R,), MAT_SKY, dtype=torch.int64, device=dev)
     seed = torch.zeros((R,), dtype=torch.int64, device=dev)
     anchor = torch.zeros((R, 3), dtype=f64, device=dev)
+    size = torch.zeros((R, 3), dtype=f64, device=dev)
     p = world.prims
     vis = visible or {"box": np.arange(len(p.box_lo)), "cyl": np.arange(len(p.cyl)), "sph": np.arange(len(p.sph))}
 
-    def take(t_new, n_new, m_new, s_new, a_new, rows=None):
+    def take(t_new, n_new, m_new, s_new, a_new, z_new, rows=None):
         _keep_closer(
-            (best_t, normal, mat, seed, anchor),
+            (best_t, normal, mat, seed, anchor, size),
             slice(None) if rows is None else rows,
-            (t_new, n_new, m_new, s_new, a_new),
+            (t_new, n_new, m_new, s_new, a_new, z_new),
         )
 
     eps = 1e-6
@@ -204,7 +206,8 @@ def intersect(
         n = n / n.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         jj = _t(idx, j, torch.int64)[j]
         anc = torch.stack([cj[:, 0], cj[:, 1], cj[:, 3]], -1)
-        take(tbest, n, _t(p.cyl_mat, j)[jj], _t(p.cyl_seed, j)[jj], anc)
+        ext = torch.stack([cj[:, 2], cj[:, 2], cj[:, 4] - cj[:, 3]], -1)
+        take(tbest, n, _t(p.cyl_mat, j)[jj], _t(p.cyl_seed, j)[jj], anc, ext)
 
     # spheres
     idx = vis["sph"]
@@ -222,12 +225,12 @@ def intersect(
         qp = o + tbest.nan_to_num(0, 0, 0)[:, None] * d
         n = (qp - sj[:, :3]) / sj[:, 3:4]
         jj = _t(idx, j, torch.int64)[j]
-        take(tbest, n, _t(p.sph_mat, j)[jj], _t(p.sph_seed, j)[jj], sj[:, :3])
+        take(tbest, n, _t(p.sph_mat, j)[jj], _t(p.sph_seed, j)[jj], sj[:, :3], sj[:, 3:4].expand(-1, 3))
 
     far = best_t > t_max
     best_t = torch.where(far, inf, best_t)
     mat = torch.where(far, torch.full_like(mat, MAT_SKY), mat)
-    hit = Hit(best_t, normal, mat, seed, anchor)
+    hit = Hit(best_t, normal, mat, seed, anchor, size)
     return intersect_terrain(world, o, d, hit, t_max, march_steps, refine_steps) if terrain else hit
 
 
@@ -247,10 +250,11 @@ def intersect_terrain(
     steepest slope cross it once in its height band: bracketed directly; grazing rays
     march `march_steps` to bracket the first crossing; then safeguarded Newton."""
     dev = o.device
-    best_t, normal, mat, seed, anchor = (x.clone() for x in (hit.t, hit.normal, hit.mat, hit.seed, hit.anchor))
+    best_t, normal, mat, seed, anchor, size = (
+        x.clone() for x in (hit.t, hit.normal, hit.mat, hit.seed, hit.anchor, hit.size))
 
-    def take(t_new, n_new, m_new, s_new, a_new, rows):
-        _keep_closer((best_t, normal, mat, seed, anchor), rows, (t_new, n_new, m_new, s_new, a_new))
+    def take(t_new, n_new, m_new, s_new, a_new, z_new, rows):
+        _keep_closer((best_t, normal, mat, seed, anchor, size), rows, (t_new, n_new, m_new, s_new, a_new, z_new))
 
     # terrain, on the downward rays that reach the terrain's height band before any object
     ter = world.terrain
@@ -327,9 +331,10 @@ def intersect_terrain(
         m = torch.full((len(rows),), MAT_GROUND, dtype=torch.int64, device=dev)
         _, (gx, gy) = ter.height_grad(q[:, 0], q[:, 1])
         n = torch.stack([-gx, -gy, torch.ones_like(gx)], -1)
-        take(t_ground, n / n.norm(dim=-1, keepdim=True), m, torch.zeros_like(m), torch.zeros_like(q), rows)
+        zero = torch.zeros_like(q)
+        take(t_ground, n / n.norm(dim=-1, keepdim=True), m, torch.zeros_like(m), zero, zero, rows)
 
-    return Hit(best_t, normal, mat, seed, anchor)
+    return Hit(best_t, normal, mat, seed, anchor, size)
 
 
 def _boxes(p: Primitives, idx: np.ndarray, o: torch.Tensor, d: torch.Tensor, rows, take, eps: float) -> None:
@@ -354,4 +359,4 @@ def _boxes(p: Primitives, idx: np.ndarray, o: torch.Tensor, d: torch.Tensor, row
     n = torch.zeros_like(d)
     n.scatter_(1, ax, -torch.sign(d_ax)[:, None])
     jj = _t(idx, j, torch.int64)[j]
-    take(t64, n, _t(p.box_mat, j)[jj], _t(p.box_seed, j)[jj], lo64[j], rows)
+    take(t64, n, _t(p.box_mat, j)[jj], _t(p.box_seed, j)[jj], lo64[j], hi64[j] - lo64[j], rows)

@@ -1,362 +1,76 @@
 """Vectorised ray casting of the embedded world: RGB, exact z-depth (inf = sky), exact normals.
 
-Geometry is float64 (raycast.intersect); textures are procedural functions of the
-world position (multi-octave value noise, facade windows with per-window jitter,
-road markings, paving), so every camera sees the same surface texture, which is
-what SIFT/COLMAP need. Octaves finer than about two pixels are faded out
-(`footprint`), a cheap anti-aliasing that keeps distant texture stable between
-frames; an octave is evaluated only on the pixels that still see it, and each
-material only on its own pixels. The lattice hash runs in int32 (bit-identical to
-the int64 formulation). Torch on CPU or CUDA; no per-pixel Python.
+Geometry is float64 (raycast.intersect) and includes the traffic at the frame's
+timestamp (traffic.world_at); appearance comes from `materials.py` (procedural in
+world coordinates, so every camera sees the same surfaces, anti-aliased by pixel
+footprint). Shading is in linear light: sun and sky from the normals, darker wall
+feet, mirror reflections of the sky on glass, paint and wet roads (view-dependent,
+as in photographs), haze and weather; then each camera develops its own image
+(`camera.py`: metering, exposure bias, white balance, vignetting, tone curve,
+noise). Optional motion blur averages the radiance of several instants of the
+exposure; depth and normals are always those at the timestamp. Torch on CPU or
+CUDA; no per-pixel Python.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
+from rubik_dataset.world import camera as CAM
+from rubik_dataset.world import materials as M
 from rubik_dataset.world import raycast as RC
 from rubik_dataset.world import scene as W
+from rubik_dataset.world import traffic as TR
+from rubik_dataset.world.noise import fbm, hash_cell, value_noise
 
 Tensor = torch.Tensor
-
-
-# --------------------------------------------------------------------------- noise
-# The hash runs in int32: multiplication and xor wrap modulo 2**32, and every step keeps
-# only low bits (& 0x7FFFFFFF, & 0xFFFF), so the values are bit-identical to the int64
-# formulation at twice the SIMD width.
-_HX, _HY, _HZ = 73856093, 19349663, 83492791
-
-
-def _seed_term(seed):
-    """seed * 2654435761 + 0x5BD1E995 wrapped to int32 (Python int or int tensor)."""
-    if isinstance(seed, Tensor):
-        return ((seed.long() * 2654435761 + 0x5BD1E995) & 0xFFFFFFFF).to(torch.int32)
-    s = (int(seed) * 2654435761 + 0x5BD1E995) & 0xFFFFFFFF
-    return s - (1 << 32) if s >= 1 << 31 else s
-
-
-def _finish(h: Tensor) -> Tensor:
-    """Avalanche of the mixed lattice key -> 16-bit integer (int32 tensor)."""
-    h = h & 0x7FFFFFFF
-    h = ((h ^ (h >> 13)) * 1274126177) & 0x7FFFFFFF
-    return (h ^ (h >> 16)) & 0xFFFF
-
-
-def _hash(ix: Tensor, iy: Tensor, iz: Tensor, seed) -> Tensor:
-    """Deterministic integer hash of lattice points -> [0, 1]."""
-    h = (ix.int() * _HX) ^ (iy.int() * _HY) ^ (iz.int() * _HZ) ^ _seed_term(seed)
-    return _finish(h).to(torch.float32) / 65535.0
-
-
-def hash_cell(ix: Tensor, iy: Tensor, seed, k: int = 0) -> Tensor:
-    """A uniform [0,1] random value per integer cell (ix, iy) and object seed."""
-    return _hash(ix, iy, torch.full_like(ix, k, dtype=torch.int32), seed)
-
-
-def value_noise(x: Tensor, y: Tensor, z: Tensor | None, seed) -> Tensor:
-    """Smooth value noise in [-1, 1] (2-D when z is None)."""
-    xf, yf = torch.floor(x), torch.floor(y)
-    fx, fy = x - xf, y - yf
-    wx, wy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
-    # per-axis key terms, shared by the 4 (8) lattice corners: (i + 1) * A == i * A + A mod 2**32
-    hx0 = xf.int() * _HX
-    hx1 = hx0 + _HX
-    hy0 = yf.int() * _HY
-    hy1 = hy0 + _HY
-    st = _seed_term(seed)
-    if z is None:
-        keys, wz = [st], None
-    else:
-        zf = torch.floor(z)
-        fz = z - zf
-        wz = fz * fz * (3 - 2 * fz)
-        hz0 = zf.int() * _HZ
-        keys = [hz0 ^ st, (hz0 + _HZ) ^ st]
-    out = []
-    for kz in keys:
-        a0, a1 = hx0 ^ kz, hx1 ^ kz
-        h00, h10 = _finish(a0 ^ hy0).float(), _finish(a1 ^ hy0).float()
-        h01, h11 = _finish(a0 ^ hy1).float(), _finish(a1 ^ hy1).float()
-        a = h00 + (h10 - h00) * wx
-        out.append(a + (h01 + (h11 - h01) * wx - a) * wy)
-    v = out[0] if wz is None else out[0] + (out[1] - out[0]) * wz
-    return v * (2 / 65535.0) - 1
-
-
-def fbm(x: Tensor, y: Tensor, seed, freq: float, octaves: int, footprint: Tensor,
-        z: Tensor | None = None, gain: float = 0.55) -> Tensor:
-    """Fractal noise (~[-1, 1]); octaves whose wavelength is under ~2 pixels fade to their mean (0).
-
-    The fade only shrinks with the octave, so each octave is evaluated on the pixels
-    where the previous one was still visible (distant pixels stop after a few octaves)."""
-    total = torch.zeros_like(x)
-    norm = sum(gain ** k for k in range(octaves))
-    half_inv_fp = 0.5 / footprint.clamp_min(1e-6)
-    amp = 1.0
-    c, s = math.cos(0.61), math.sin(0.61)  # rotate each octave: no axis-aligned lattice artefacts
-    sel = None  # indices into the full arrays once compacted
-    for k in range(octaves):
-        fade = (half_inv_fp / freq - 1.0).clamp(0, 1)
-        live = fade > 0
-        n_live = int(live.sum())
-        if n_live == 0:
-            break
-        if n_live < 0.8 * len(fade):  # compact to the pixels that still see this octave
-            idx = torch.nonzero(live)[:, 0]
-            x, y, fade, half_inv_fp = x[idx], y[idx], fade[idx], half_inv_fp[idx]
-            z = None if z is None else z[idx]
-            if isinstance(seed, Tensor):
-                seed = seed[idx]
-            sel = idx if sel is None else sel[idx]
-        kseed = seed * 31 + k
-        n = value_noise(x * freq, y * freq, None if z is None else z * freq, kseed)
-        if sel is None:
-            total += (amp / norm) * fade * n
-        else:
-            total.index_add_(0, sel, (amp / norm) * fade * n)
-        x, y = c * x - s * y, s * x + c * y
-        freq *= 2.03
-        amp *= gain
-    return total
-
-
-def _edge_fade(scale: float, footprint: Tensor) -> Tensor:
-    """Weight of a sharp pattern of size `scale` metres: 1 when it spans >= 3 pixels, 0 under 1."""
-    return ((scale / footprint.clamp_min(1e-6) - 1.0) / 2.0).clamp(0, 1)
-
-
-def _blobs(n: Tensor, threshold: float, width: float = 0.08) -> Tensor:
-    """Soft-thresholded noise: blobs with crisp edges (what a blob detector such as SIFT locks on)."""
-    return ((n - threshold) / width).clamp(0, 1)
-
-
-def _masked(mask: Tensor, fill: float, fn, *cols: Tensor) -> Tensor:
-    """fn(*cols) on the rows where mask is set, `fill` elsewhere (per-pixel functions only)."""
-    out = torch.full(mask.shape, fill, dtype=torch.float32, device=mask.device)
-    idx = torch.nonzero(mask)[:, 0]
-    if len(idx):
-        out[idx] = fn(*(c[idx] for c in cols))
-    return out
+__all__ = ["Rendered", "camera_rays", "render_camera", "trace", "shade", "sky_color", "fbm", "hash_cell",
+           "value_noise"]
 
 
 def _rgb(r, g, b, like: Tensor) -> Tensor:
     return torch.tensor([r, g, b], dtype=torch.float32, device=like.device)
 
 
-# --------------------------------------------------------------------------- materials
-def _ground(world: W.World, P: Tensor, fp: Tensor) -> Tensor:
-    """Road, sidewalk or lot albedo; each texture is evaluated only on its own pixels."""
-    x64, y64 = P[:, 0].double(), P[:, 1].double()
-    cls, dx, dy = world.ground_class(x64, y64)
-    x, y = P[:, 0], P[:, 1]
-    dx, dy = dx.float(), dy.float()
-    out = torch.empty_like(P)
-    paved = torch.nonzero(cls < 2)[:, 0]
-    if len(paved):
-        xp, yp, fpp = x[paved], y[paved], fp[paved]
-        n1 = fbm(xp, yp, 11, 0.08, 4, fpp)
-        n2 = fbm(xp, yp, 12, 1.5, 5, fpp)
-        is_road = cls[paved] == 0
-        for rows, fn in ((torch.nonzero(is_road)[:, 0], _road), (torch.nonzero(~is_road)[:, 0], _sidewalk)):
-            if len(rows):
-                r = paved[rows]
-                out[r] = fn(world, x[r], y[r], dx[r], dy[r], fp[r], n1[rows], n2[rows])
-    lot = torch.nonzero(cls == 2)[:, 0]
-    if len(lot):
-        out[lot] = _lot(x[lot], y[lot], fp[lot])
-    return out
-
-
-def _road(world, x, y, dx, dy, fp, n1, n2) -> Tensor:
-    # asphalt: dark grey, repaired patches, fine grain
-    patches = _blobs(fbm(x, y, 13, 0.25, 4, fp), 0.2) * _edge_fade(0.8, fp)
-    spots = _blobs(fbm(x, y, 15, 1.2, 3, fp), 0.35) * _edge_fade(0.25, fp)
-    stains = _blobs(fbm(x, y, 16, 0.6, 3, fp), 0.3, 0.15) * _edge_fade(0.5, fp)
-    asphalt = (0.30 + 0.05 * n1 + 0.16 * n2 - 0.10 * patches + 0.16 * spots - 0.08 * stains)[:, None] \
-        * _rgb(1.0, 1.0, 1.02, x)
-    # road markings (worn): centre dashes, parking-lane lines, crosswalks next to intersections
-    wear = (0.75 + 0.25 * fbm(x, y, 14, 2.0, 3, fp)).clamp(0, 1)
-    on_x_street = dy < dx  # the nearest street runs along x
-    along = torch.where(on_x_street, x, y)
-    across = torch.where(on_x_street, dy, dx)
-    other = torch.where(on_x_street, dx, dy)
-    lw = _edge_fade(0.12, fp)
-    dash = (across < 0.07) & (torch.remainder(along, 9.0) < 3.2) & (other > W.ROAD_HALF)
-    lane = ((across - W.LANE_WIDTH).abs() < 0.06) & (other > W.ROAD_HALF + W.SIDEWALK)
-    cross_band = (other > W.ROAD_HALF + 0.6) & (other < W.ROAD_HALF + 3.4) & (across < W.ROAD_HALF - 0.3)
-    zebra = cross_band & (torch.remainder(torch.where(on_x_street, y, x), 1.2) < 0.6)
-    paint = ((dash | lane).float() * lw + zebra.float() * _edge_fade(0.6, fp)) * wear
-    paint_col = torch.where(dash[:, None], _rgb(0.85, 0.75, 0.35, x), _rgb(0.86, 0.86, 0.84, x))
-    road = asphalt * (1 - paint[:, None]) + paint_col * paint[:, None]
-    return road * 0.7 if world.weather == "rain" else road
-
-
-def _sidewalk(world, x, y, dx, dy, fp, n1, n2) -> Tensor:
-    # paving tiles with per-tile tone, grout lines, stains; a bright curb strip
-    tile = 0.6
-    tx, ty = torch.floor(x / tile), torch.floor(y / tile)
-    tone = hash_cell(tx, ty, 21)
-    grout = ((torch.remainder(x, tile) < 0.035) | (torch.remainder(y, tile) < 0.035)).float() * _edge_fade(0.1, fp)
-    d_curb = torch.minimum(dx, dy) - W.ROAD_HALF
-    dirt = _blobs(fbm(x, y, 22, 0.7, 3, fp), 0.25) * _edge_fade(0.4, fp)
-    paving = (0.52 + 0.25 * tone * _edge_fade(tile, fp) + 0.08 * n1 + 0.14 * n2 - 0.2 * grout - 0.18 * dirt)
-    paving = torch.where(d_curb < 0.25, 0.72 + 0.05 * n2, paving)
-    return paving[:, None] * _rgb(1.0, 0.97, 0.92, x)
-
-
-def _lot(x, y, fp) -> Tensor:
-    # lots between buildings: grass / gravel mix
-    mix = (0.5 + 0.9 * fbm(x, y, 31, 0.15, 3, fp)).clamp(0, 1)[:, None]
-    grass = (0.35 + 0.15 * fbm(x, y, 32, 3.0, 4, fp))[:, None] * _rgb(0.55, 0.75, 0.35, x)
-    gravel = (0.5 + 0.15 * fbm(x, y, 33, 4.0, 4, fp))[:, None] * _rgb(0.8, 0.75, 0.65, x)
-    return mix * grass + (1 - mix) * gravel
-
-
-_FACADE_PALETTE = [
-    (0.72, 0.42, 0.32), (0.80, 0.76, 0.68), (0.62, 0.62, 0.64), (0.86, 0.80, 0.62), (0.55, 0.35, 0.28),
-    (0.70, 0.72, 0.76), (0.92, 0.90, 0.86), (0.46, 0.50, 0.56), (0.78, 0.58, 0.42), (0.66, 0.70, 0.60),
-]
-_CAR_PALETTE = [(0.75, 0.1, 0.1), (0.1, 0.2, 0.6), (0.85, 0.85, 0.85), (0.1, 0.1, 0.1), (0.5, 0.5, 0.55),
-                (0.8, 0.7, 0.2), (0.2, 0.45, 0.3), (0.6, 0.6, 0.65)]
-
-
-def _facade(world: W.World, P: Tensor, N: Tensor, seed: Tensor, anchor: Tensor, fp: Tensor,
-            emissive: Tensor) -> Tensor:
-    s0 = seed
-    h = [hash_cell(s0, s0 * 0, 7, k) for k in range(6)]
-    pal = torch.tensor(_FACADE_PALETTE, device=P.device)
-    base = pal[(s0 % len(_FACADE_PALETTE)).long()] * (0.85 + 0.3 * h[0])[:, None]
-    roof = N[:, 2].abs() > 0.5
-    u = torch.where(N[:, 1].abs() > N[:, 0].abs(), P[:, 0] - anchor[:, 0], P[:, 1] - anchor[:, 1])
-    v = P[:, 2]
-    floor_h = 2.6 + 0.8 * h[1]
-    spacing = 1.6 + 1.6 * h[2]
-    win_w = spacing * (0.35 + 0.3 * h[3])
-    win_h = floor_h * (0.4 + 0.25 * h[4])
-    g0 = 0.6
-    iu = torch.floor(u / spacing)
-    iv = torch.floor((v - g0) / floor_h)
-    fu = (u - (iu + 0.5) * spacing)
-    fv = (v - g0 - (iv + 0.55) * floor_h)
-    cell = hash_cell(iu + 977 * s0, iv, 41)
-    cell2 = hash_cell(iu + 977 * s0, iv, 42)
-    ww = win_w * (0.9 + 0.2 * cell2)
-    is_win = (fu.abs() < ww / 2) & (fv.abs() < win_h / 2) & (iv >= 1) & (cell > 0.04)
-    frame = is_win & ((fu.abs() > ww / 2 - 0.08) | (fv.abs() > win_h / 2 - 0.08))
-    # shop fronts on the ground floor: wide windows and a coloured sign band
-    shop_cell = hash_cell(torch.floor(u / 5.0) + 977 * s0, s0 * 0, 43)
-    shop = (iv < 1) & (v > 0.3) & (v < 2.4) & (torch.remainder(u, 5.0) > 0.6) & (shop_cell > 0.3)
-    sign = (iv < 1) & (v > 2.55) & (v < 3.1) & (shop_cell > 0.45)
-    wall_px = ~roof  # wall textures are only evaluated where a wall is seen
-    wall_n = _masked(
-        wall_px,
-        0.0,
-        lambda u, v, fp, s0: fbm(u, v, 51, 0.4, 5, fp) + 0.5 * fbm(u, v, 52 + s0 % 7, 3.0, 3, fp),
-        u,
-        v,
-        fp,
-        s0,
-    )
-    brick = s0 % 3 == 0
-    mortar = brick & (
-        (torch.remainder(v, 0.075) < 0.012) | (torch.remainder(u + 0.125 * (torch.floor(v / 0.075) % 2), 0.25) < 0.012)
-    )
-    slab = (iv >= 1) & (torch.remainder(v - g0, floor_h) < 0.18)
-    wall = base * (0.8 + 0.45 * wall_n)[:, None]
-    # dirt and weathering blobs at two scales, posters/graffiti near the ground
-    grime = _masked(
-        wall_px,
-        0.0,
-        lambda u, v, fp, s0: _blobs(fbm(u, v, 55 + s0 % 11, 0.6, 3, fp), 0.25) * _edge_fade(0.6, fp),
-        u,
-        v,
-        fp,
-        s0,
-    )
-    flecks = _masked(
-        wall_px,
-        0.0,
-        lambda u, v, fp, s0: _blobs(fbm(u, v, 56 + s0 % 5, 2.5, 2, fp), 0.4) * _edge_fade(0.2, fp),
-        u,
-        v,
-        fp,
-        s0,
-    )
-    wall = wall * (1 - 0.35 * grime + 0.3 * flecks)[:, None]
-    low = (v < 2.4) & (v > 0.4) & wall_px
-    poster = low & (
-        _masked(
-            low, 0.0, lambda u, v, fp, s0: _blobs(fbm(u, v * 2.0, 57 + s0 % 13, 0.5, 2, fp), 0.3, 0.03), u, v, fp, s0
-        )
-        > 0.5
-    )
-    poster_col = torch.stack([hash_cell(torch.floor(u / 1.3), s0, 60 + k) for k in range(3)], -1) * 0.85 + 0.1
-    wall = wall * (1 - 0.25 * (mortar.float() * _edge_fade(0.075, fp)))[:, None]
-    wall = wall * (1 - 0.12 * slab.float() * _edge_fade(0.18, fp))[:, None]
-    glass_t = (
-        0.08 + 0.4 * cell2 + 0.1 * _masked(is_win & wall_px, 0.0, lambda u, v, fp: fbm(u, v, 53, 1.0, 2, fp), u, v, fp)
-    )
-    curtain = (cell > 0.5) & (fv > (cell - 0.75) * win_h) & (fu.abs() < ww / 2 - 0.12)
-    glass = glass_t[:, None] * _rgb(0.85, 0.95, 1.1, P)
-    curtain_col = torch.stack([hash_cell(iu + 977 * s0, iv, 45 + k) for k in range(3)], -1) * 0.6 + 0.35
-    glass = torch.where(curtain[:, None], curtain_col, glass)
-    sign_col = torch.stack([hash_cell(torch.floor(u / 5.0), s0, 44 + k) for k in range(3)], -1) * 0.8 + 0.1
-    win_fade = _edge_fade(0.5, fp)[:, None]
-    col = torch.where(is_win[:, None], glass * win_fade + wall * (1 - win_fade), wall)
-    col = torch.where(frame[:, None], (0.8 * win_fade + wall * (1 - win_fade)), col)
-    col = torch.where(shop[:, None], (0.18 + 0.15 * cell2)[:, None] * _rgb(0.9, 1.0, 1.1, P), col)
-    col = torch.where(sign[:, None], sign_col, col)
-    col = torch.where((poster & ~shop & ~sign)[:, None], poster_col, col)
-    roof_col = (0.42 + 0.08 * _masked(roof, 0.0, lambda x, y, fp: fbm(x, y, 54, 0.5, 5, fp), P[:, 0], P[:, 1], fp))[
-        :, None
-    ] * _rgb(1, 1, 1, P)
-    col = torch.where(roof[:, None], roof_col, col)
-    # lit windows at night (emissive)
-    lit = is_win & (~frame) & (cell2 > 0.45) & ~roof
-    emissive[:] = torch.where(lit[:, None], _rgb(1.0, 0.85, 0.55, P) * (0.6 + 0.4 * cell)[:, None], emissive)
-    return col
-
-
-def _objects(mat: Tensor, P: Tensor, N: Tensor, seed: Tensor, anchor: Tensor, fp: Tensor) -> Tensor:
-    x, y, z = P[:, 0], P[:, 1], P[:, 2]
-    col = torch.zeros_like(P)
-    cars = torch.tensor(_CAR_PALETTE, device=P.device)
-    body = cars[(seed % len(_CAR_PALETTE)).long()] * (0.9 + 0.1 * fbm(x + y, z, 61, 2.0, 3, fp))[:, None]
-    low = (z - anchor[:, 2] < 0.55).float()[:, None]
-    body = body * (1 - 0.55 * low)
-    col = torch.where((mat == W.MAT_CAR)[:, None], body, col)
-    glass = (0.10 + 0.1 * (z - anchor[:, 2]) + 0.04 * fbm(x + y, z, 62, 1.0, 2, fp))[:, None] * _rgb(0.9, 1.0, 1.1, P)
-    col = torch.where((mat == W.MAT_CAR_GLASS)[:, None], glass, col)
-    pole = (0.45 + 0.1 * fbm(x + y, z, 63, 1.0, 4, fp))[:, None] * _rgb(1, 1, 1.05, P)
-    col = torch.where((mat == W.MAT_POLE)[:, None], pole, col)
-    ang = torch.atan2(y - anchor[:, 1], x - anchor[:, 0])
-    bark = (0.3 + 0.12 * fbm(ang * 0.6, z * 1.5, 64, 2.0, 4, fp))[:, None] * _rgb(0.55, 0.4, 0.28, P)
-    col = torch.where((mat == W.MAT_TRUNK)[:, None], bark, col)
-    leaves = (0.3 + 0.25 * fbm(x, y, 65 + seed, 1.2, 5, fp, z=z))[:, None] * _rgb(0.45, 0.7, 0.3, P)
-    col = torch.where((mat == W.MAT_CROWN)[:, None], leaves, col)
-    return col
-
-
+# --------------------------------------------------------------------------- light
 def sky_color(world: W.World, d: Tensor) -> Tensor:
+    """Linear sky radiance along unit directions d (R, 3)."""
     dz = d[:, 2].clamp(-1, 1)
     el = dz.clamp_min(0).sqrt()[:, None]
     if world.weather == "night":
-        return (0.03 + 0.04 * (1 - el)) * _rgb(0.6, 0.7, 1.0, d)
+        return (0.004 + 0.006 * (1 - el)) * _rgb(0.6, 0.7, 1.0, d)
     if world.weather in ("rain", "overcast"):
-        horizon, zenith = _rgb(0.72, 0.74, 0.76, d), _rgb(0.55, 0.58, 0.62, d)
+        horizon, zenith = _rgb(0.5, 0.52, 0.55, d), _rgb(0.3, 0.32, 0.36, d)
     else:
-        horizon, zenith = _rgb(0.78, 0.85, 0.93, d), _rgb(0.32, 0.52, 0.84, d)
+        horizon, zenith = _rgb(0.62, 0.72, 0.85, d), _rgb(0.1, 0.24, 0.62, d)
     col = horizon * (1 - el) + zenith * el
     k = 1.0 / dz.clamp_min(0.05)  # clouds on a plane far above: soft, low contrast
-    cl = fbm(d[:, 0] * k, d[:, 1] * k, 71, 0.8, 3, torch.full_like(dz, 1e-3))
-    return col + (0.08 * cl.clamp_min(0))[:, None]
+    cl = fbm(d[:, 0] * k, d[:, 1] * k, 71, 0.8, 4, torch.full_like(dz, 1e-3))
+    col = col + (0.12 * cl.clamp_min(0) * (dz > 0))[:, None]
+    sun = torch.tensor(world.sun, dtype=torch.float32, device=d.device)
+    if world.weather == "clear":  # a glow around the sun (seen in reflections)
+        col = col + (2.0 * ((d @ sun).clamp_min(0) ** 64))[:, None] * _rgb(1.0, 0.9, 0.75, d)
+    below = (dz < 0)[:, None]
+    return torch.where(below, _rgb(0.08, 0.08, 0.08, d).expand_as(col), col)
+
+
+def street_reflection(world: W.World, d: Tensor, P: Tensor) -> Tensor:
+    """What a mirror at P sees along d: the sky above ~15° elevation, below it mostly the street's
+    other side (buildings: a dim, streaky grey that changes along the street)."""
+    sky = sky_color(world, d)
+    dz = d[:, 2]
+    walls = (0.035 + 0.03 * fbm(P[:, 0] + P[:, 1] + 8.0 * d[:, 0], 5.0 * dz, 74, 0.8, 2,
+                                torch.full_like(dz, 1e-3)))[:, None] * _rgb(1.0, 0.98, 0.95, d)
+    if world.weather == "night":
+        walls = walls * 0.1
+    w = ((0.26 - dz) / 0.12).clamp(0, 1)[:, None] * (dz > -0.02)[:, None]
+    return sky * (1 - w) + walls * w
 
 
 def shade(world: W.World, hit: RC.Hit, o: Tensor, d: Tensor, focal: float) -> Tensor:
-    """Linear RGB in [0, 1] for every ray."""
+    """Linear RGB radiance for every ray (not clamped; the camera develops it)."""
     R = d.shape[0]
     d32 = d.float()
     rgb = torch.zeros((R, 3), dtype=torch.float32, device=d.device)
@@ -366,42 +80,62 @@ def shade(world: W.World, hit: RC.Hit, o: Tensor, d: Tensor, focal: float) -> Te
     if len(idx) == 0:
         return rgb
     t = hit.t[idx]
-    # world positions relative to nothing: float32 keeps 0.1 mm at a few hundred metres
+    # world positions: float32 keeps 0.1 mm at a few hundred metres
     P = (o[idx] + t[:, None] * d[idx]).float()
     N = hit.normal[idx].float()
-    mat, seed, anchor = hit.mat[idx], hit.seed[idx], hit.anchor[idx].float()
-    cos_i = (N * d32[idx]).sum(-1).abs().clamp_min(0.15)
+    dv = d32[idx]
+    mat, seed, anchor, size = hit.mat[idx], hit.seed[idx], hit.anchor[idx].float(), hit.size[idx].float()
+    cos_i = (N * dv).sum(-1).abs().clamp_min(0.15)
     fp = (t.float() / focal) / cos_i  # metres per pixel on the surface
     albedo = torch.zeros_like(P)
+    refl = torch.zeros_like(fp)
     emissive = torch.zeros_like(P)
-    g = mat == W.MAT_GROUND
-    if g.any():
-        albedo[g] = _ground(world, P[g], fp[g])
-    f = mat == W.MAT_FACADE
-    if f.any():
-        e = torch.zeros((int(f.sum()), 3), device=P.device)
-        albedo[f] = _facade(world, P[f], N[f], seed[f], anchor[f], fp[f], e)
-        emissive[f] = e
-    ob = ~(g | f)
-    if ob.any():
-        albedo[ob] = _objects(mat[ob], P[ob], N[ob], seed[ob], anchor[ob], fp[ob])
-    # lighting from the normals: sun + sky ambient, darker at the foot of walls
+    for m_ids, fn in (((W.MAT_GROUND,), "ground"), ((W.MAT_FACADE,), "facade"),
+                      ((W.MAT_CAR, W.MAT_CAR_GLASS), "vehicle"), (None, "objects")):
+        sel = mat >= W.MAT_POLE if m_ids is None else \
+            torch.stack([mat == m for m in m_ids]).any(0)
+        r = torch.nonzero(sel)[:, 0]
+        if len(r) == 0:
+            continue
+        if fn == "ground":
+            albedo[r], refl[r] = M.ground(world, P[r], fp[r])
+        elif fn == "facade":
+            e = torch.zeros((len(r), 3), device=P.device)
+            albedo[r], refl[r] = M.facade(world, P[r], N[r], seed[r], anchor[r], size[r], fp[r], e)
+            emissive[r] = e
+        elif fn == "vehicle":
+            albedo[r], refl[r] = M.vehicle(mat[r], P[r], N[r], seed[r], anchor[r], size[r], fp[r])
+        else:
+            albedo[r] = M.objects(mat[r], P[r], N[r], seed[r], anchor[r], size[r], fp[r])
+    a_lin = CAM.to_linear(albedo)
+    # sun + sky light from the normals, darker at the foot of walls
     sun = torch.tensor(world.sun, dtype=torch.float32, device=P.device)
     lam = (N @ sun).clamp_min(0)
     sky_term = 0.5 + 0.5 * N[:, 2]
-    occl = 1 - 0.25 * torch.exp(-(P[:, 2] - world.terrain.lo) / 1.2) * (N[:, 2].abs() < 0.5).float()
+    occl = 1 - 0.35 * torch.exp(-(P[:, 2] - world.terrain.lo) / 1.0) * (N[:, 2].abs() < 0.5).float()
     if world.weather == "clear":
-        light = 0.38 + 0.22 * sky_term + 0.65 * lam
-        haze_d, haze_c = 350.0, _rgb(0.78, 0.85, 0.93, P)
+        light = 0.28 + 0.32 * sky_term + 1.6 * lam
+        haze_d, haze_c = 450.0, _rgb(0.55, 0.65, 0.78, P)
     elif world.weather == "night":
-        light = 0.10 + 0.06 * sky_term + 0.05 * lam
-        haze_d, haze_c = 200.0, _rgb(0.03, 0.04, 0.06, P)
+        light = 0.012 + 0.008 * sky_term + 0.01 * lam
+        haze_d, haze_c = 200.0, _rgb(0.004, 0.005, 0.008, P)
     else:
-        light = 0.55 + 0.35 * sky_term
-        haze_d, haze_c = 140.0 if world.weather == "rain" else 250.0, _rgb(0.70, 0.72, 0.75, P)
-    col = albedo * (light * occl)[:, None]
+        light = 0.45 + 0.4 * sky_term
+        haze_d, haze_c = 140.0 if world.weather == "rain" else 250.0, _rgb(0.45, 0.47, 0.5, P)
+    col = a_lin * (light * occl)[:, None]
+    # mirror reflection of the sky (Schlick Fresnel on top of each material's reflectivity)
+    r_idx = torch.nonzero(refl > 0)[:, 0]
+    if len(r_idx):
+        n_r, d_r = N[r_idx], dv[r_idx]
+        c = (n_r * d_r).sum(-1)
+        n_r = torch.where((c > 0)[:, None], -n_r, n_r)
+        c = c.abs()
+        mirror = d_r - 2 * (n_r * d_r).sum(-1, keepdim=True) * n_r
+        fres = refl[r_idx] + (1 - refl[r_idx]) * (1 - c) ** 5 * 0.5
+        env = street_reflection(world, mirror, P[r_idx])
+        col[r_idx] = col[r_idx] * (1 - fres[:, None]) + env * fres[:, None]
     if world.weather == "night":
-        col = col + emissive
+        col = col + emissive * 0.3
     fog = (1 - torch.exp(-t.float() / haze_d))[:, None]
     rgb[idx] = col * (1 - fog) + haze_c * fog
     return rgb
@@ -435,15 +169,14 @@ def camera_rays(K: np.ndarray, cam_from_world: np.ndarray, height: int, width: i
     return o, d, dc
 
 
-def render_camera(
-    world: W.World, K: np.ndarray, cam_from_world: np.ndarray, height: int, width: int, device=None, tile: int = 64
-) -> Rendered:
-    """Render one pinhole camera (true pose) into RGB, z-depth and camera-frame normals.
+def trace(world: W.World, K: np.ndarray, cam_from_world: np.ndarray, height: int, width: int, device=None,
+          tile: int = 64) -> tuple[Tensor, Tensor, Tensor]:
+    """Linear radiance (H*W, 3), z-depth (H*W,) and camera-frame normals (H*W, 3) of one pinhole
+    camera, row-major, for a world as it is (static primitives plus whatever traffic it holds).
 
     Rays are intersected per image tile against only the objects inside the tile's
-    pyramid (`world.cull_frustum`: typically 3-20 boxes instead of ~60 for a
-    bounding-sphere cone), then against the terrain all at once, then shaded at once;
-    each texture layer is evaluated only on the pixels that show it."""
+    pyramid (`raycast.cull_frustum`: typically 3-20 boxes), then against the terrain all
+    at once, then shaded at once; each texture layer only on the pixels that show it."""
     o, d, dc = camera_rays(K, cam_from_world, height, width, device)
     R = torch.as_tensor(cam_from_world[:3, :3], dtype=torch.float64, device=d.device)
     centre = o[0].cpu().numpy()
@@ -459,21 +192,19 @@ def render_camera(
     # the four corner pixels of each tile (row-major inside the tile), in cyclic order:
     # every ray of the tile lies in the pyramid they span
     n_tx = (width + tile - 1) // tile
-    corner_idx = []
-    for ti in range(len(counts)):
-        tw = min(tile, width - (ti % n_tx) * tile)
-        th = counts[ti] // max(tw, 1)
-        corner_idx.append(np.array([0, tw - 1, th * tw - 1, (th - 1) * tw]))
     hits = []
     start = 0
     for ti, n in enumerate(counts):
         if n == 0:
             continue
+        tw = min(tile, width - (ti % n_tx) * tile)
+        th = n // max(tw, 1)
+        corners = np.array([0, tw - 1, th * tw - 1, (th - 1) * tw])
         sl = slice(start, start + n)
-        vis = RC.cull_frustum(world, centre, dn[start + corner_idx[ti]])
+        vis = RC.cull_frustum(world, centre, dn[start + corners])
         hits.append(RC.intersect(world, o[sl], d[sl], vis, terrain=False))
         start += n
-    hit = RC.Hit(*(torch.cat([getattr(h, f) for h in hits]) for f in ("t", "normal", "mat", "seed", "anchor")))
+    hit = RC.Hit(*(torch.cat([getattr(h, f) for h in hits]) for f in ("t", "normal", "mat", "seed", "anchor", "size")))
     hit = RC.intersect_terrain(world, o, d, hit)  # the terrain needs no culling: all rays at once
     rgb = shade(world, hit, o, d, focal)
     depth = hit.t * dc[:, 2]
@@ -483,10 +214,23 @@ def render_camera(
     n_cam = torch.where(torch.isfinite(hit.t)[:, None], n_cam, torch.zeros_like(n_cam))
     inv = torch.empty_like(order_t)
     inv[order_t] = torch.arange(len(order_t), device=d.device)
-    rgb, depth, n_cam = rgb[inv], depth[inv], n_cam[inv]
-    rgb = (rgb.clamp(0, 1) ** (1 / 1.1) * 255 + 0.5).to(torch.uint8).reshape(height, width, 3)
+    return rgb[inv], depth[inv], n_cam[inv]
+
+
+def render_camera(
+    world: W.World, K: np.ndarray, cam_from_world: np.ndarray, height: int, width: int, device=None, tile: int = 64,
+    time_us: int | None = None, response: CAM.Response = CAM.NEUTRAL, blur: tuple = (),
+) -> Rendered:
+    """Render one camera (true pose) at `time_us` (None: the static world only) into RGB, z-depth
+    and camera-frame normals. `blur`: extra (cam_from_world, time_us) instants of the exposure
+    whose radiance is averaged with the timestamp's (motion blur); the truth is the timestamp's."""
+    rad, depth, n_cam = trace(TR.world_at(world, time_us), K, cam_from_world, height, width, device, tile)
+    if blur:
+        for T_b, t_b in blur:
+            rad = rad + trace(TR.world_at(world, t_b), K, T_b, height, width, device, tile)[0]
+        rad = rad / (1 + len(blur))
     return Rendered(
-        rgb.cpu().numpy(),
+        CAM.develop(rad, response, K, height, width),
         depth.reshape(height, width).float().cpu().numpy(),
         n_cam.reshape(height, width, 3).float().cpu().numpy(),
     )

@@ -20,7 +20,13 @@ import numpy as np
 import torch
 
 # Material ids (used by render.py to pick a texture).
-MAT_SKY, MAT_GROUND, MAT_FACADE, MAT_ROOF, MAT_CAR, MAT_CAR_GLASS, MAT_POLE, MAT_TRUNK, MAT_CROWN = range(9)
+(MAT_SKY, MAT_GROUND, MAT_FACADE, MAT_ROOF, MAT_CAR, MAT_CAR_GLASS, MAT_POLE, MAT_TRUNK, MAT_CROWN, MAT_SIGN,
+ MAT_HEDGE) = range(11)
+
+# Vehicle texture seeds: VEHICLE_SEED + 8 k + 2 kind + front, where `front` = 1 when the vehicle's
+# front is at the high end of its long axis and kind is one of VEHICLE_KINDS (the shader reads both).
+VEHICLE_SEED = 1 << 20
+VEHICLE_KINDS = ("car", "van", "bus")
 
 # Street cross-section (metres from the street centre line).
 LANE_WIDTH = 3.5          # one driving lane per direction
@@ -246,6 +252,44 @@ class _Builder:
         return p
 
 
+# --------------------------------------------------------------------------- vehicles and signs
+VEHICLE_SIZES = {"car": ((3.9, 4.8), (1.7, 1.9), (1.45, 1.6)), "van": ((4.8, 5.8), (1.9, 2.05), (1.95, 2.3)),
+                 "bus": ((10.5, 12.0), (2.45, 2.55), (2.9, 3.2))}
+SIGN_SEED = 1 << 22  # + 4 k + kind: 0 traffic sign, 1 bin, 2 poster board
+
+
+def vehicle_seed(k: int, kind: str, front: bool) -> int:
+    return VEHICLE_SEED + 8 * k + 2 * VEHICLE_KINDS.index(kind) + int(front)
+
+
+def sign_seed(k: int, kind: int) -> int:
+    return SIGN_SEED + 4 * k + kind
+
+
+def vehicle_size(rng: np.random.Generator, kind: str) -> tuple[float, float, float]:
+    (l0, l1), (w0, w1), (h0, h1) = VEHICLE_SIZES[kind]
+    return float(rng.uniform(l0, l1)), float(rng.uniform(w0, w1)), float(rng.uniform(h0, h1))
+
+
+def vehicle_boxes(xy, ground_z: float, along_x: bool, length: float, width: float, height: float, kind: str,
+                  front: bool, cabin_back: float = 0.12) -> list[tuple]:
+    """(lo, hi, material) boxes of a vehicle centred at `xy` with its long axis along x or y.
+
+    The body starts 0.3 m under the ground (the terrain is bumpy); a car has a glass cabin on
+    its body, `cabin_back` (fraction of the half length) towards its rear; vans and buses are
+    one box whose windows the shader paints."""
+    x, y = float(xy[0]), float(xy[1])
+    hx, hy = (length / 2, width / 2) if along_x else (width / 2, length / 2)
+    if kind != "car":
+        return [((x - hx, y - hy, ground_z - 0.3), (x + hx, y + hy, ground_z + height), MAT_CAR)]
+    top = ground_z + 0.95
+    cx, cy = (0.72 * hx, 0.9 * hy) if along_x else (0.9 * hx, 0.72 * hy)
+    off = -cabin_back * (1 if front else -1)
+    ox, oy = (off * hx, 0.0) if along_x else (0.0, off * hy)
+    return [((x - hx, y - hy, ground_z - 0.3), (x + hx, y + hy, top), MAT_CAR),
+            ((x + ox - cx, y + oy - cy, top), (x + ox + cx, y + oy + cy, ground_z + height), MAT_CAR_GLASS)]
+
+
 # --------------------------------------------------------------------------- the world
 @dataclass
 class World:
@@ -258,6 +302,7 @@ class World:
     prims: Primitives
     weather: str            # "clear", "overcast", "rain", "night"
     sun: np.ndarray         # unit vector towards the sun (world frame)
+    traffic: object = None  # traffic.Traffic: vehicles added per frame (traffic.world_at), not static geometry
 
     def ground_class(self, x, y):
         """0 road, 1 sidewalk, 2 lot (torch or NumPy); plus distances to the nearest street centre lines."""
@@ -296,7 +341,15 @@ def _block_buildings(b: _Builder, rng, x0, x1, y0, y1, seed_base):
                 lo, hi = (x1 - setback - depth, pos, -2.0), (x1 - setback, pos + w, height)
             b.box(lo, hi, MAT_FACADE, sid)
             sid += 1
-            pos += w + (rng.uniform(1.5, 4.0) if rng.random() < 0.2 else 0.0)
+            gap = rng.uniform(1.5, 4.0) if rng.random() < 0.2 else 0.0
+            if gap > 2.0:  # a hedge along the sidewalk in front of the gap
+                a, c, hh = pos + w + 0.3, pos + w + gap - 0.3, rng.uniform(0.8, 1.4)
+                edge, inward = ((y0, 1), (y1, -1), (x0, 1), (x1, -1))[side]
+                across = sorted((edge + inward * 0.1, edge + inward * 0.8))
+                lo, hi = ((a, across[0]), (c, across[1])) if horizontal else ((across[0], a), (across[1], c))
+                b.box((*lo, -1.0), (*hi, hh), MAT_HEDGE, sid)
+                sid += 1
+            pos += w + gap
     return sid
 
 
@@ -346,6 +399,7 @@ def make_world(seed: int, terrain_amplitude: float = 0.08, weather: str = "clear
 
     b = _Builder()
     sid = 1000
+    n_vehicles = n_signs = 0
     inset = ROAD_HALF + SIDEWALK
     for i in range(len(xs) - 1):
         for j in range(len(ys) - 1):
@@ -363,16 +417,16 @@ def make_world(seed: int, terrain_amplitude: float = 0.08, weather: str = "clear
                 p = a + u * d + side * (LANE_WIDTH + PARKING_WIDTH / 2) * n
                 near = np.abs(p[0] - xs).min() if along_x else np.abs(p[1] - ys).min()
                 if near > inset + 4.0 and rng.random() < 0.6:
-                    length, width = rng.uniform(3.9, 4.8), rng.uniform(1.7, 1.9)
-                    hx, hy = (length / 2, width / 2) if along_x else (width / 2, length / 2)
+                    kind = "van" if rng.random() < 0.15 else "car"
+                    length, width, height = vehicle_size(rng, kind)
+                    # parked in the travel direction of its side (right-hand traffic), a few the other way
+                    ahead = (d[0] if along_x else d[1]) * (1 if side < 0 else -1) > 0
+                    front = ahead != (rng.random() < 0.1)
                     hc = float(terrain.height(p[0], p[1]))
-                    b.box((p[0] - hx, p[1] - hy, hc - 0.3), (p[0] + hx, p[1] + hy, hc + 0.95), MAT_CAR, sid)
-                    cx, cy = 0.75 * hx if along_x else 0.9 * hx, 0.9 * hy if along_x else 0.75 * hy
-                    off = rng.uniform(-0.3, 0.1) * (hx if along_x else hy)
-                    ox, oy = (off, 0.0) if along_x else (0.0, off)
-                    b.box((p[0] + ox - cx, p[1] + oy - cy, hc + 0.95), (p[0] + ox + cx, p[1] + oy + cy, hc + 1.5),
-                          MAT_CAR_GLASS, sid)
-                    sid += 1
+                    for lo, hi, m in vehicle_boxes(p, hc, along_x, length, width, height, kind, front,
+                                                   rng.uniform(0.04, 0.2)):
+                        b.box(lo, hi, m, vehicle_seed(n_vehicles, kind, front))
+                    n_vehicles += 1
                 u += rng.uniform(5.5, 9.0)
             # street lights near the curb, trees further in
             u = rng.uniform(3.0, 12.0)
@@ -382,6 +436,21 @@ def make_world(seed: int, terrain_amplitude: float = 0.08, weather: str = "clear
                 if near > inset + 1.0:
                     b.cylinder(p[0], p[1], 0.12, -1.0, rng.uniform(6.0, 8.0), MAT_POLE, sid)
                     sid += 1
+                    if rng.random() < 0.45:  # a traffic sign on the pole, facing along the street
+                        z0 = float(terrain.height(p[0], p[1])) + rng.uniform(2.1, 2.6)
+                        hw, ht, c = rng.uniform(0.3, 0.4), rng.uniform(0.55, 0.8), p + 0.14 * d
+                        ext = np.array([0.02, hw]) if along_x else np.array([hw, 0.02])
+                        b.box((*(c - ext), z0), (*(c + ext), z0 + ht), MAT_SIGN, sign_seed(n_signs, 0))
+                        n_signs += 1
+                    if rng.random() < 0.3:  # a bin or a poster board on the sidewalk
+                        kind = 1 if rng.random() < 0.6 else 2
+                        c = p + rng.uniform(1.5, 3.0) * d + side * 0.6 * n
+                        half = np.array([0.3, 0.3]) if kind == 1 else (
+                            np.array([0.7, 0.06]) if along_x else np.array([0.06, 0.7]))
+                        top = 0.95 if kind == 1 else 2.1
+                        z0 = float(terrain.height(c[0], c[1]))
+                        b.box((*(c - half), z0 - 0.3), (*(c + half), z0 + top), MAT_SIGN, sign_seed(n_signs, kind))
+                        n_signs += 1
                 q = a + (u + rng.uniform(6.0, 10.0)) * d + side * (ROAD_HALF + SIDEWALK - 0.9) * n
                 near = np.abs(q[0] - xs).min() if along_x else np.abs(q[1] - ys).min()
                 if near > inset + 2.0 and rng.random() < 0.7:

@@ -34,6 +34,7 @@ from rubik_dataset.caching import config_key, write_parquet_atomic, write_text_a
 from rubik_dataset.conventions import CAMERA_CHANNELS
 from rubik_dataset.errors import RubikError
 from rubik_dataset.stage import StageDir
+from rubik_dataset.world import camera as CAM
 from rubik_dataset.world import render as Rd
 from rubik_dataset.world import scene as W
 from rubik_dataset.world.plan import TERRAIN_AMPLITUDE_M, plan_scene
@@ -45,8 +46,8 @@ from rubik_dataset.world.tables import VERSION, build_tables, token, write_map
 def _render_one(world: W.World, job, root: Path, width: int, height: int, jpeg_quality: int, device) -> None:
     from PIL import Image
 
-    filename, K, T, depth_rel, normals_rel = job
-    img = Rd.render_camera(world, K, T, height, width, device=device)
+    filename, K, T, depth_rel, normals_rel, time_us, response, blur = job
+    img = Rd.render_camera(world, K, T, height, width, device=device, time_us=time_us, response=response, blur=blur)
     jpg = root / filename
     jpg.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(img.rgb).save(jpg, quality=jpeg_quality)
@@ -95,13 +96,16 @@ def _config_key(**kw) -> str:
 def main(out_dir, scenes: int = 2, seed: int = 0, width: int = 400, height: int = 225, *,
          duration: float = 6.0, fps: int = 12, keyframe_hz: float = 2.0, jpeg_quality: int = 92,
          device: str | None = None, threads: int | None = None, workers: int = 1, progress: bool = True,
-         terrain_amplitude: float = TERRAIN_AMPLITUDE_M) -> Path:
+         terrain_amplitude: float = TERRAIN_AMPLITUDE_M, motion_blur_ms: float = 0.0, blur_samples: int = 3,
+         noise_dn: float = 1.2) -> Path:
     """Write the embedded world as a nuScenes tree at `out_dir` and return `out_dir`.
 
     Scenes already rendered with the same settings (truth/progress/<scene>/, a StageDir) are
     skipped, so an interrupted run resumes; the tables are rewritten every time.
     `workers` > 1 renders images in that many processes (one torch thread each): the
-    renderer runs many small tensor ops, so processes scale better than threads."""
+    renderer runs many small tensor ops, so processes scale better than threads.
+    `motion_blur_ms` > 0 averages `blur_samples` instants of an exposure that long (costs
+    `blur_samples` renders per image; off by default); `noise_dn` is the sensor noise."""
     import torch
 
     if scenes < 1:
@@ -114,17 +118,22 @@ def main(out_dir, scenes: int = 2, seed: int = 0, width: int = 400, height: int 
     torch.set_num_threads(int(threads or 1))
     try:
         return _main(out_dir, scenes, seed, width, height, duration, fps, keyframe_hz, jpeg_quality, device,
-                     threads or 1, workers, progress, terrain_amplitude)
+                     threads or 1, workers, progress, terrain_amplitude, float(motion_blur_ms), int(blur_samples),
+                     float(noise_dn))
     finally:
         torch.set_num_threads(previous_threads)
 
 
 def _main(out_dir, scenes, seed, width, height, duration, fps, keyframe_hz, jpeg_quality, device, threads,
-          workers, progress, terrain_amplitude) -> Path:
+          workers, progress, terrain_amplitude, motion_blur_ms, blur_samples, noise_dn) -> Path:
     root = Path(out_dir)
     root.mkdir(parents=True, exist_ok=True)
+    if motion_blur_ms < 0 or blur_samples < 1:
+        raise ValueError(f"motion_blur_ms={motion_blur_ms} must be >= 0 and blur_samples={blur_samples} >= 1")
+    blur_on = motion_blur_ms > 0 and blur_samples > 1
     key = _config_key(seed=seed, width=width, height=height, duration=duration, fps=fps,
-                      keyframe_hz=keyframe_hz, jpeg_quality=jpeg_quality, terrain=terrain_amplitude, format=1)
+                      keyframe_hz=keyframe_hz, jpeg_quality=jpeg_quality, terrain=terrain_amplitude, format=2,
+                      blur=[motion_blur_ms, blur_samples] if blur_on else None, noise=noise_dn)
     plans = [plan_scene(i, seed, duration, fps, keyframe_hz, terrain_amplitude=terrain_amplitude)
              for i in range(scenes)]
     truth = root / "truth"
@@ -159,7 +168,12 @@ def _main(out_dir, scenes, seed, width, height, duration, fps, keyframe_hz, jpeg
                     "normals": normals_rel,
                 }
             )
-            jobs.append((f.filename, Ks[f.channel], T, depth_rel, normals_rel))
+            blur = ()
+            if blur_on:  # the other instants of the exposure (the timestamp itself is the truth's)
+                times = [t for t in CAM.exposure_times(f.timestamp, motion_blur_ms, blur_samples) if t != f.timestamp]
+                blur = tuple((G.invert_pose(plan.ego_true_at(t) @ cams[f.channel]), t) for t in times)
+            response = CAM.camera_response(plan.world_seed, f.channel, f.timestamp, noise_dn)
+            jobs.append((f.filename, Ks[f.channel], T, depth_rel, normals_rel, f.timestamp, response, blur))
         if done:
             continue
         _render_jobs(
@@ -207,6 +221,9 @@ def _main(out_dir, scenes, seed, width, height, duration, fps, keyframe_hz, jpeg
             "description": p.description,
             "route_length_m": p.world.route.length,
             "terrain_amplitude_m": float(np.sum(p.world.terrain.amp)),
+            "ego_wait_s": p.drive.wait,
+            "stopped_s_in_window": float(max(0.0, min(p.drive.wait, p.t_first + duration) - max(0.0, p.t_first))),
+            "moving_vehicles": len(p.world.traffic.movers),
         }
         for p in plans
     }
@@ -239,6 +256,10 @@ def configure_cli(parser) -> None:
         help=f"scale of the ground's bumps in metres (default {TERRAIN_AMPLITUDE_M}); "
         "0 gives flat ground, where planar poses are exact",
     )
+    parser.add_argument("--motion-blur-ms", type=float, default=0.0,
+                        help="exposure time for motion blur in ms (default 0: off; costs --blur-samples renders/image)")
+    parser.add_argument("--blur-samples", type=int, default=3, help="instants averaged per blurred image (default 3)")
+    parser.add_argument("--noise-dn", type=float, default=1.2, help="sensor noise in 8-bit steps (default 1.2)")
 
 
 def run_cli(args) -> int:
@@ -256,6 +277,9 @@ def run_cli(args) -> int:
             threads=args.threads,
             workers=args.workers,
             terrain_amplitude=args.terrain_amplitude,
+            motion_blur_ms=args.motion_blur_ms,
+            blur_samples=args.blur_samples,
+            noise_dn=args.noise_dn,
         )
     except ValueError as e:
         raise RubikError(str(e)) from e
