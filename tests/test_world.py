@@ -13,10 +13,12 @@ import torch
 from rubik_dataset import geometry as G
 from rubik_dataset.conventions import CAMERA_CHANNELS
 from rubik_dataset.testing import TEST_PRESET
+from rubik_dataset.world import camera as CAM
 from rubik_dataset.world import plan, rig, synth, tables
 from rubik_dataset.world import raycast as RC
 from rubik_dataset.world import render as Rd
 from rubik_dataset.world import scene as W
+from rubik_dataset.world import traffic as TR
 
 SIZE = (96, 54)
 
@@ -218,3 +220,139 @@ def test_noise_is_deterministic_and_band_limited():
     n = Rd.fbm(x, y, 5, 1.0, 5, fine)
     assert torch.equal(n, Rd.fbm(x, y, 5, 1.0, 5, fine)) and n.std() > 0.1
     assert Rd.fbm(x, y, 5, 1.0, 5, coarse).abs().max() == 0  # all octaves under 2 px footprint fade out
+
+
+# --------------------------------------------------------------------------- the realism features
+@pytest.fixture(scope="module")
+def long_plan():
+    """A scene window long enough to reach back into the stop at the first intersection."""
+    return plan.plan_scene(0, 0, 8.0, 12, 2.0)
+
+
+def test_the_ego_stops_and_starts(long_plan):
+    front = [f for f in long_plan.frames if f.channel == "CAM_FRONT"]
+    xy = np.array([f.world_from_ego_planar[:2, 3] for f in front])
+    step = np.linalg.norm(np.diff(xy, axis=0), axis=-1)
+    stopped = step < 1e-6
+    assert stopped.sum() >= 12            # at least a second at rest (12 Hz): zero-baseline pairs exist
+    assert step.max() > 0.3               # and it drives before and after (> 3.6 m/s)
+    # one stop, contiguous: rest, then it drives off through the turn
+    runs = np.flatnonzero(np.diff(stopped.astype(int)))
+    assert len(runs) <= 2 and not stopped[-1]
+    # the kinematics: s(t) is continuous and never goes backwards
+    d = long_plan.drive
+    t = np.linspace(-10, 20, 3001)
+    s = d.s(t)
+    assert (np.diff(s) >= -1e-12).all() and np.abs(np.diff(s)).max() < d.speed * 0.011
+    assert abs(float(d.s(np.array([d.time_at(d.s_stop + 7.0)]))[0]) - (d.s_stop + 7.0)) < 1e-9
+    assert "wait at intersection" in long_plan.description
+    # the true 6-DoF poses of the stopped frames are identical too (the car rests on the terrain)
+    E = np.array([f.world_from_ego_true for f in front])[:-1][stopped]
+    assert np.abs(E - E[0]).max() < 1e-9
+
+
+def _mover_in_view(p):
+    """A frame, a moving vehicle and its box at that frame's time, with the vehicle in the camera's view."""
+    for f in p.frames[::6]:
+        T = G.invert_pose(f.world_from_ego_true @ rig.ego_from_camera(f.channel))
+        boxes = p.world.traffic.boxes(f.timestamp, p.world.terrain)
+        for lo, hi, mat, seed in boxes:
+            c = (np.asarray(lo) + np.asarray(hi)) / 2
+            Xc = G.transform_points(T, c[None])[0]
+            if 6.0 < Xc[2] < 25.0 and abs(Xc[0]) < 0.4 * Xc[2] and mat == W.MAT_CAR:
+                return f, T, seed
+    raise AssertionError("no moving vehicle in front of any camera")
+
+
+def test_moving_vehicles_are_in_each_frames_exact_depth(long_plan):
+    p = long_plan
+    assert len(p.world.traffic.movers) >= 5
+    f, T, seed = _mover_in_view(p)
+    K = rig.intrinsics(f.channel, *SIZE)
+    at = Rd.render_camera(p.world, K, T, SIZE[1], SIZE[0], time_us=f.timestamp)
+    static = Rd.render_camera(p.world, K, T, SIZE[1], SIZE[0])           # the static world: no traffic
+    later = Rd.render_camera(p.world, K, T, SIZE[1], SIZE[0], time_us=f.timestamp + 600_000)
+    scene_t = TR.world_at(p.world, f.timestamp)
+    o, d, dc = Rd.camera_rays(K, T, SIZE[1], SIZE[0])
+    hit = RC.intersect(scene_t, o, d)
+    on_car = (hit.seed.numpy() == seed).reshape(SIZE[1], SIZE[0])
+    assert on_car.sum() >= 10
+    assert np.allclose(at.depth, (hit.t * dc[:, 2]).float().numpy().reshape(at.depth.shape), rtol=1e-6)
+    # the vehicle is in this frame's depth, not in the static world's, and has moved 0.6 s later
+    assert (at.depth[on_car] < static.depth[on_car] - 0.5).mean() > 0.9
+    assert (np.abs(later.depth[on_car] - at.depth[on_car]) > 0.05).mean() > 0.5
+    # exact: its pixels lie on a face of its box at that time, normals unit and facing the camera
+    X = G.backproject(np.where(on_car, at.depth, 0).astype(np.float64), K)
+    Xw = G.transform_points(G.invert_pose(T), X)[on_car]
+    lo, hi = scene_t.prims.box_lo, scene_t.prims.box_hi
+    mine = scene_t.prims.box_seed == seed
+    lo, hi = lo[mine], hi[mine]
+    inside = ((Xw[:, None] >= lo[None] - 1e-3) & (Xw[:, None] <= hi[None] + 1e-3)).all(-1)
+    on_face = (np.minimum(np.abs(Xw[:, None] - lo[None]), np.abs(Xw[:, None] - hi[None])) < 1e-3).any(-1)
+    assert (inside & on_face).any(-1).all()
+    N = at.normals[on_car]
+    assert np.allclose(np.linalg.norm(N, axis=-1), 1, atol=1e-5) and ((N * X[on_car]).sum(-1) < 0).all()
+
+
+def test_traffic_keeps_clear_of_the_ego(long_plan):
+    p = long_plan
+    for f in p.frames[::3]:
+        ego = f.world_from_ego_true[:2, 3]
+        for lo, hi, _, _ in p.world.traffic.boxes(f.timestamp, p.world.terrain):
+            gap = np.maximum(np.maximum(np.asarray(lo[:2]) - ego, ego - np.asarray(hi[:2])), 0)
+            assert np.linalg.norm(gap) > 0.5  # no camera inside a vehicle
+
+
+def test_exposure_and_white_balance_differ_per_camera():
+    responses = {ch: CAM.camera_response(7, ch, 1_000_000) for ch in CAMERA_CHANNELS}
+    assert len({r.ev for r in responses.values()}) == 6 and len({r.white_balance for r in responses.values()}) == 6
+    assert CAM.camera_response(7, "CAM_FRONT", 5).ev == responses["CAM_FRONT"].ev       # fixed per camera and scene
+    assert CAM.camera_response(8, "CAM_FRONT", 5).ev != responses["CAM_FRONT"].ev       # but not across scenes
+    rad = torch.rand(SIZE[0] * SIZE[1], 3, generator=torch.Generator().manual_seed(0)) * 0.4
+    K = rig.intrinsics("CAM_FRONT", *SIZE)
+    imgs = {ch: CAM.develop(rad, r, K, SIZE[1], SIZE[0]) for ch, r in responses.items()}
+    means = np.array([im.reshape(-1, 3).mean(0) for im in imgs.values()])
+    assert np.ptp(means.mean(1)) > 5                       # brightness differs between cameras
+    assert np.ptp(means[:, 0] / means[:, 2]) > 0.05        # and so does the colour balance
+    again = CAM.develop(rad, responses["CAM_BACK"], K, SIZE[1], SIZE[0])
+    assert np.array_equal(again, imgs["CAM_BACK"])          # deterministic, noise included
+    # metering: a darker scene is brightened towards the same key, not fully
+    dark = CAM.develop(rad * 0.25, CAM.NEUTRAL, K, SIZE[1], SIZE[0]).mean()
+    bright = CAM.develop(rad, CAM.NEUTRAL, K, SIZE[1], SIZE[0]).mean()
+    assert dark < bright < dark * 1.6
+
+
+def test_textures_have_energy_at_several_scales(world):
+    """A street view at 480×270 (the CI size): many SIFT keypoints, and band-pass energy at
+    every scale from 2 to 32 pixels (the old blotchy world had ~300 keypoints at this size)."""
+    import cv2
+
+    size = (480, 270)
+    K, T = _camera(world, "CAM_FRONT_LEFT", world.route.corner_s[0] - 15, size)
+    r = Rd.render_camera(world, K, T, size[1], size[0], response=CAM.camera_response(0, "CAM_FRONT_LEFT", 0))
+    gray = cv2.cvtColor(r.rgb, cv2.COLOR_RGB2GRAY)
+    n_kp = len(cv2.SIFT_create().detect(gray, None))
+    assert n_kp > 400, n_kp
+    g = gray.astype(np.float32)
+    solid = np.isfinite(r.depth)
+    bands = []
+    for sigma in (1, 2, 4, 8, 16):
+        dog = cv2.GaussianBlur(g, (0, 0), sigma) - cv2.GaussianBlur(g, (0, 0), 2 * sigma)
+        bands.append(float(np.abs(dog[solid]).mean()))
+    assert min(bands) > 1.0, bands  # grey levels of band-pass contrast at each octave
+
+
+def test_motion_blur_changes_pixels_not_truth(long_plan):
+    p = long_plan
+    f = next(f for f in p.frames if f.channel == "CAM_FRONT_LEFT" and f.timestamp > p.sample_times[-1] - 500_000)
+    cam = rig.ego_from_camera(f.channel)
+    T = G.invert_pose(f.world_from_ego_true @ cam)
+    assert np.allclose(G.invert_pose(p.ego_true_at(f.timestamp) @ cam), T)
+    K = rig.intrinsics(f.channel, *SIZE)
+    times = CAM.exposure_times(f.timestamp, 30.0, 3)
+    assert times[1] == f.timestamp and times[2] - times[0] == 30_000
+    blur = tuple((G.invert_pose(p.ego_true_at(t) @ cam), t) for t in times if t != f.timestamp)
+    sharp = Rd.render_camera(p.world, K, T, SIZE[1], SIZE[0], time_us=f.timestamp)
+    blurred = Rd.render_camera(p.world, K, T, SIZE[1], SIZE[0], time_us=f.timestamp, blur=blur)
+    assert np.array_equal(sharp.depth, blurred.depth) and np.array_equal(sharp.normals, blurred.normals)
+    assert np.abs(sharp.rgb.astype(int) - blurred.rgb).mean() > 0.5

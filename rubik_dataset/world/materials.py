@@ -222,35 +222,55 @@ def facade(world: W.World, P: Tensor, N: Tensor, seed: Tensor, anchor: Tensor, s
     return albedo, refl
 
 
-def _wall_texture(style: Tensor, base: Tensor, u: Tensor, v: Tensor, s: Tensor, fp: Tensor) -> Tensor:
-    """The wall material at its finest scales (per style), modulating `base`."""
-    n_big = fbm(u, v, 51, 0.15, 3, fp)
-    n_fine = fbm(u, v, 52, 3.0, 5, fp)
-    shade = 0.9 + 0.12 * n_big + 0.1 * n_fine
-    # brick: running bond, per-brick tone, mortar
+def _brick(u, v, s, fp, n_big, n_fine):
+    """Running bond, a tone per brick, mortar joints."""
     bh, bw = 0.075, 0.25
     row = torch.floor(v / bh)
     uu = u + 0.5 * bw * torch.remainder(row, 2)
     ci = torch.floor(uu / bw)
-    b_tone = hash_cell(ci + 131 * s, row, 58)
     f = fade(bh, fp)
     mortar = (1 - rect(uu - (ci + 0.5) * bw, v - (row + 0.5) * bh, bw / 2 - 0.006, bh / 2 - 0.006, fp)) * f \
         + 0.12 * (1 - f)
-    brick = (0.82 + 0.35 * (b_tone - 0.5) * f + 0.1 * n_fine) * (1 - 0.3 * mortar) + 0.25 * mortar
-    # concrete: panel joints and form-tie holes; stone: large blocks with per-block tone
-    pw = 1.2 + 1.8 * _rand(s, 20)
-    panel = lines(u, pw, 0.02, fp) + lines(v, 1.5, 0.02, fp)
+    tone = 0.82 + 0.35 * (hash_cell(ci + 131 * s, row, 58) - 0.5) * f + 0.06 * n_big + 0.1 * n_fine
+    return tone * (1 - 0.3 * mortar) + 0.25 * mortar
+
+
+def _plaster(u, v, s, fp, n_big, n_fine):
+    """Render with a fine grain, flaking patches and hairline cracks."""
+    flakes = blobs(fbm(u, v, 53, 2.5, 3, fp), 0.35, 0.05)
+    cracks = (1 - (fbm(u, v, 57, 0.6, 3, fp).abs() / 0.02).clamp(0, 1)) * fade(0.01, fp)
+    return (0.9 + 0.12 * n_big + 0.1 * n_fine) * (1 - 0.12 * flakes) * (1 - 0.3 * cracks)
+
+
+def _concrete(u, v, s, fp, n_big, n_fine):
+    """Panels with joints and a grid of form-tie holes."""
+    panel = lines(u, 1.2 + 1.8 * _rand(s, 20), 0.02, fp) + lines(v, 1.5, 0.02, fp)
     ties = disc(torch.remainder(u, 0.6) - 0.3, torch.remainder(v, 0.5) - 0.25, 0.015, fp)
-    concrete = shade * (1 - 0.35 * panel.clamp(0, 1)) * (1 - 0.4 * ties)
-    srow = torch.floor(v / 0.34)
-    su = u + 0.3 * torch.remainder(srow, 2)
-    sci = torch.floor(su / 0.6)
-    stone = (0.85 + 0.25 * (hash_cell(sci + 71 * s, srow, 59) - 0.5) * fade(0.34, fp) + 0.1 * n_fine) \
-        * (1 - 0.3 * (1 - rect(su - (sci + 0.5) * 0.6, v - (srow + 0.5) * 0.34, 0.295, 0.165, fp)) * fade(0.3, fp))
-    plaster = shade * (1 - 0.12 * blobs(fbm(u, v, 53, 2.5, 3, fp), 0.35, 0.05)) \
-        * (1 - 0.3 * (1 - (fbm(u, v, 57, 0.6, 3, fp).abs() / 0.02).clamp(0, 1)) * fade(0.01, fp))
-    glass = 0.8 + 0.2 * n_big
-    t = torch.stack([brick, plaster, concrete, stone, glass], -1).gather(1, style[:, None])[:, 0]
+    return (0.9 + 0.12 * n_big + 0.1 * n_fine) * (1 - 0.35 * panel.clamp(0, 1)) * (1 - 0.4 * ties)
+
+
+def _stone(u, v, s, fp, n_big, n_fine):
+    """Large ashlar blocks, a tone per block."""
+    row = torch.floor(v / 0.34)
+    su = u + 0.3 * torch.remainder(row, 2)
+    ci = torch.floor(su / 0.6)
+    joint = (1 - rect(su - (ci + 0.5) * 0.6, v - (row + 0.5) * 0.34, 0.295, 0.165, fp)) * fade(0.3, fp)
+    return (0.85 + 0.25 * (hash_cell(ci + 71 * s, row, 59) - 0.5) * fade(0.34, fp) + 0.1 * n_fine) * (1 - 0.3 * joint)
+
+
+def _glass_wall(u, v, s, fp, n_big, n_fine):
+    return 0.8 + 0.2 * n_big
+
+
+def _wall_texture(style: Tensor, base: Tensor, u: Tensor, v: Tensor, s: Tensor, fp: Tensor) -> Tensor:
+    """The wall material at its finest scales, each style on its own pixels, modulating `base`."""
+    n_big = fbm(u, v, 51, 0.15, 3, fp)
+    n_fine = fbm(u, v, 52, 3.0, 5, fp)
+    t = torch.empty_like(u)
+    for k, fn in enumerate((_brick, _plaster, _concrete, _stone, _glass_wall)):
+        r = torch.nonzero(style == k)[:, 0]
+        if len(r):
+            t[r] = fn(u[r], v[r], s[r], fp[r], n_big[r], n_fine[r])
     return base * t[:, None]
 
 
@@ -294,7 +314,11 @@ def _wall(u, v, width, top, s, fp, emissive) -> tuple[Tensor, Tensor]:
     # windows of the upper floors: opening, content, frame, mullions, sill, AC units
     win = rect(fu, fv, ww / 2, wh / 2, fp) * in_facade
     wseed = s * 4099 + iu.long() * 131 + iv.long()
-    glass, g_refl, lit = _window_glass(fu, fv, ww, wh, u, v, wseed, fp, is_glass)
+    glass, g_refl, lit = torch.zeros_like(col), torch.zeros_like(u), torch.zeros_like(u)
+    wi = torch.nonzero(win > 0)[:, 0]  # what a window shows, only where one is seen
+    if len(wi):
+        glass[wi], g_refl[wi], lit[wi] = _window_glass(fu[wi], fv[wi], ww[wi], wh[wi], u[wi], v[wi], wseed[wi],
+                                                       fp[wi], is_glass[wi])
     frame = (win - rect(fu, fv, ww / 2 - frame_w, wh / 2 - frame_w, fp)).clamp(0, 1)
     two = _rand(s, 12) < 0.6
     mullion = (cover(frame_w / 2 - fu.abs(), fp) * two + cover(frame_w / 2 - (fv - wh * 0.22).abs(), fp)
@@ -315,9 +339,51 @@ def _wall(u, v, width, top, s, fp, emissive) -> tuple[Tensor, Tensor]:
             * (style == _STYLES.index("plaster")) * (_rand(s, 14) < 0.5))
     shut_col = _palette(_SHOP, (_rand(s, 15) * 8).long(), u) * 0.8
     col = _mix(col, shut_col * (0.75 + 0.25 * lines(fv, 0.06, 0.03, fp))[:, None], shut)
+    # balconies (railings) and flower boxes under some windows
+    kind = hash_cell(wseed, s, 65)
+    rail = rect(fu, fv + wh / 2 - 0.45, ww / 2 + 0.25, 0.5, fp) * in_facade * (kind < 0.14) * (~is_glass)
+    bars = (lines(fu, 0.12, 0.025, fp) + cover(0.03 - (fv + wh / 2 - 0.92).abs(), fp)).clamp(0, 1)
+    rail_col = _palette(_FRAMES, (hash_cell(wseed, s, 66) * 5).long(), u) * 0.5
+    col = _mix(col, rail_col, rail * bars)
+    box_ = rect(fu, fv + wh / 2 + 0.12, ww / 2, 0.12, fp) * in_facade * (kind >= 0.14) * (kind < 0.26) * (~is_glass)
+    flowers = blobs(fbm(u, v, 67, 9.0, 2, fp), 0.1, 0.15)
+    f_col = _mix(_rgb(0.2, 0.45, 0.15, u).expand_as(col), _palette(_CURTAINS, (hash_cell(wseed, s, 68) * 6).long(), u),
+                 flowers)
+    col = _mix(col, f_col, box_)
+    # mid-scale weathering with crisp edges, and street-level posters and graffiti
+    patch = blobs(fbm(u, v, 59, 0.9, 3, fp), 0.3, 0.06) * (~is_glass)
+    col = col * (1 - 0.13 * patch * (2 * _rand(s, 16) - 0.6))[:, None]
+    col = _wall_decals(col, u, v, width, gf, s, fp, is_glass)
     # ground floor: shop fronts or doors with windows
-    col, refl = _ground_floor(col, refl, emissive, u, v, width, gf, s, fp, frame_col)
+    gi = torch.nonzero((v < gf) & (v > -1.0))[:, 0]
+    if len(gi):
+        e = emissive[gi]
+        col[gi], refl[gi] = _ground_floor(col[gi], refl[gi], e, u[gi], v[gi], width[gi], gf[gi], s[gi], fp[gi],
+                                          frame_col[gi])
+        emissive[gi] = e
     return col, refl
+
+
+def _wall_decals(col, u, v, width, gf, s, fp, is_glass) -> Tensor:
+    """Posters with lettering and graffiti on the walls at street level, each one different."""
+    cell = 1.6 + 1.2 * _rand(s, 40)
+    ci = torch.floor(u / cell)
+    h = [hash_cell(ci + 613 * s, s * 0, 41, k) for k in range(5)]
+    fu = u - (ci + 0.5) * cell
+    pw, ph = cell * (0.2 + 0.15 * h[1]), 0.35 + 0.3 * h[2]
+    pv = v - (1.1 + 0.8 * h[3])
+    poster = rect(fu, pv, pw, ph, fp) * (h[0] < 0.22) * (u > 0.5) * (u < width - 0.5) * (~is_glass)
+    blocks = hash_cell(torch.floor((fu + pw) / (pw * 0.7)), torch.floor((pv + ph) / (ph * 0.5)) + 11 * ci, 42)
+    p_col = _palette(_SHOP, (blocks * 8 + 3 * h[4]).long(), u) * (0.7 + 0.3 * fbm(u, v, 43, 3.0, 2, fp))[:, None]
+    p_col = _mix(p_col, _rgb(0.95, 0.95, 0.92, u).expand_as(col),
+                 glyphs(fu + pw, pv + ph * 0.2, 0.12, 0.17, ci + 97 * s, fp, 0.5) * (pv < ph * 0.55) * (pv > ph * 0.05))
+    col = _mix(col, p_col, poster)
+    tag = blobs(fbm(u * 1.4, v * 2.0, 44, 1.2, 3, fp * 2.0), 0.25, 0.04) * (v < 2.2) * (v > 0.3) \
+        * (h[0] >= 0.22) * (h[0] < 0.45) * (~is_glass)
+    outline = blobs(fbm(u * 1.4, v * 2.0, 44, 1.2, 3, fp * 2.0), 0.17, 0.04) * (v < 2.2) * (v > 0.3) \
+        * (h[0] >= 0.22) * (h[0] < 0.45) * (~is_glass)
+    col = _mix(col, _rgb(0.08, 0.08, 0.1, u).expand_as(col), outline)
+    return _mix(col, _palette(_SHOP, (h[4] * 8).long(), u) * 1.1, tag)
 
 
 def _window_glass(fu, fv, ww, wh, u, v, wseed, fp, curtain_wall) -> tuple[Tensor, Tensor, Tensor]:

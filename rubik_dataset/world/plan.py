@@ -26,10 +26,9 @@ BAD_WEATHER_EVERY = 3  # scene i with i % 3 == 2 is rainy or at night (exercises
 # nuScenes' planar poses by about this much / 1-2 degrees.
 TERRAIN_AMPLITUDE_M = 0.15
 
-# The ego's front bumper is this far ahead of its origin (the rear axle); it stops with the
-# bumper just behind the painted stop line.
-FRONT_OVERHANG_M = 3.7
-STOP_LINE_M = W.ROAD_HALF + 4.2  # the stop line's far edge, from the cross street's centre line
+# The ego waits this far before the start of its first turn (for a gap in the traffic, like a
+# nuScenes car at a light), with its rear axle 1.5 m short of the arc.
+WAIT_BEFORE_TURN_M = 1.5
 
 
 @dataclass(frozen=True)
@@ -62,22 +61,13 @@ class Drive:
 
 
 def stop_arc_length(world: W.World) -> float:
-    """Where the ego's rear axle rests before the first intersection: bumper behind the stop line."""
-    _, s0, _, p0, heading = world.route.pieces[0]
-    s_arc = world.route.pieces[1][1]
-    a_xy, _ = world.route.pose(np.array([s_arc]))
-    f = np.array([np.cos(heading), np.sin(heading)])
-    along_x = abs(f[0]) > 0.5
-    lines = world.xs if along_x else world.ys
-    c = float(a_xy[0, 0] if along_x else a_xy[0, 1])
-    cross = float(lines[np.argmin(np.abs(lines - c))])  # the cross street's centre line
-    to_cross = (cross - c) * (f[0] if along_x else f[1])
-    return s_arc + to_cross - STOP_LINE_M - FRONT_OVERHANG_M
+    """Where the ego comes to rest: just before its first turn."""
+    return world.route.pieces[1][1] - WAIT_BEFORE_TURN_M
 
 
 def make_drive(world: W.World, rng: np.random.Generator, speed: float | None = None) -> Drive:
     v = float(speed if speed is not None else rng.uniform(6.0, 9.0))
-    return Drive(stop_arc_length(world), v, float(rng.uniform(1.8, 2.6)), float(rng.uniform(1.2, 1.8)),
+    return Drive(stop_arc_length(world), v, float(rng.uniform(2.0, 3.0)), float(rng.uniform(1.6, 2.4)),
                  float(rng.uniform(2.5, 5.0)))
 
 

@@ -96,8 +96,8 @@ def _min_gap(a: np.ndarray, ra: float, b: np.ndarray, rb: float) -> float:
 
 
 def _lanes(world: W.World, ego_xy: np.ndarray, ego_dirs: set[tuple]) -> list[tuple]:
-    """(point on the lane centre line, unit direction) of every lane near the ego's path,
-    except the lanes the ego itself drives in."""
+    """(lane centre line at the world's upstream edge, unit direction) of every lane near the
+    ego's path, except the lanes the ego itself drives in."""
     lanes = []
     for along_x, lines in ((True, world.ys), (False, world.xs)):
         for c in lines:
@@ -107,7 +107,8 @@ def _lanes(world: W.World, ego_xy: np.ndarray, ego_dirs: set[tuple]) -> list[tup
             for sign in (1.0, -1.0):
                 d = (sign, 0.0) if along_x else (0.0, sign)
                 right = np.array([d[1], -d[0]])
-                p = (np.array([0.0, c]) if along_x else np.array([c, 0.0])) + W.EGO_LANE_OFFSET * right
+                entry = 0.0 if sign > 0 else (world.extent[0] if along_x else world.extent[1])  # upstream edge
+                p = (np.array([entry, c]) if along_x else np.array([c, entry])) + W.EGO_LANE_OFFSET * right
                 key = (round(float(c), 3), d)
                 if key not in ego_dirs:
                     lanes.append((p, d))
