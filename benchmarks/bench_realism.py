@@ -1,13 +1,17 @@
 """Can matchers see the embedded world? SIFT on a benchmark world, against the paper and a baseline world.
 
-    python benchmarks/bench_realism.py                                # 2 scenes × 8 s at 800×450, baseline cf80ab4
+    python benchmarks/bench_realism.py                                # 2 scenes × 10 s at 800×450, 2 Hz, vs cf80ab4
     python benchmarks/bench_realism.py --baseline-rev none --scenes 1 # the current world only
     python benchmarks/bench_realism.py --out /tmp/realism --workers 2 --pairs-per-box 20
 
 For each world (the current code, and the world package `rubik_dataset/world/` as
 committed at `--baseline-rev`, run from a throw-away copy): synth -> `rubik build
 --depth truth` (the demo's config, label maps at a quarter of the image size) ->
-`rubik eval --method sift`, then prints side by side:
+`rubik eval --method sift`, then prints side by side the numbers below. By default the
+world has its keyframes only (`--fps 2`, nuScenes' 2 Hz samples): the paper's 4.2 M
+candidate pairs over 85 scenes are ~49 k per scene, i.e. ~300 images, the keyframes of a
+20 s scene, not the ~1400 images of its 12 Hz sweeps; it also keeps the benchmark at
+~250 images per world on a 2-core machine. Each scene's 10 s window holds its stop.
 
   * SIFT keypoints per image (OpenCV defaults, as the `sift` matcher; on a fixed sample
     of images);
@@ -55,7 +59,7 @@ BINS = ["overlap 80-100", "overlap 60-80", "overlap 40-60", "overlap 20-40", "ov
 def _synth(world_pkg: str, pkg_path: Path | None, out: Path, args) -> float:
     """Render a world with the `synth` of `world_pkg` in a fresh process; returns wall seconds."""
     kw = dict(scenes=args.scenes, seed=args.seed, width=args.width, height=args.height, duration=args.duration,
-              workers=args.workers, progress=False)
+              fps=args.fps, keyframe_hz=2.0, workers=args.workers, progress=False)
     code = "import sys\n"
     if pkg_path is not None:
         code += f"sys.path.insert(0, {str(pkg_path)!r})\n"
@@ -202,7 +206,8 @@ def _report(new: dict, old: dict | None, render: dict, args) -> None:
         ms = [f"{r['new_ms']:.0f}"] + ([f"{r['ref_ms']:.0f}"] if old else [])
         rows.append((f"render ms CPU / image at {size}", ms))
     w = max(len(r[0]) for r in rows)
-    print(f"\nworld: {args.scenes} scene(s) × {args.duration} s at {args.width}×{args.height}, seed {args.seed}; "
+    print(f"\nworld: {args.scenes} scene(s) × {args.duration} s at {args.width}×{args.height}, {args.fps} Hz, "
+          f"seed {args.seed}; "
           f"build = demo config, maps at 1/4, {args.pairs_per_box} pairs per box; eval = sift")
     print(f"{'':{w}}  " + "  ".join(f"{c:>24}" for c in cols))
     for name, vals in rows:
@@ -220,7 +225,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--width", type=int, default=800)
     ap.add_argument("--height", type=int, default=450)
-    ap.add_argument("--duration", type=float, default=8.0, help="seconds per scene (default 8: reaches into the stop)")
+    ap.add_argument("--duration", type=float, default=10.0, help="seconds per scene (default 10: holds the stop)")
+    ap.add_argument("--fps", type=int, default=2, help="camera frame rate (default 2: keyframes only; 12: sweeps too)")
     ap.add_argument("--pairs-per-box", type=int, default=20)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--baseline-rev", default="cf80ab4", help="git revision of the baseline world ('none': skip)")
