@@ -104,7 +104,7 @@ def _measure(world: Path, release: Path, results: Path, work: Path, conf) -> dic
 
     df = A.load_results([results])
     pairs = read_pairs(release, columns=["pair_id", "cam2_from_cam1"]).to_pandas()
-    base = {p: float(np.linalg.norm(np.asarray(T, float).reshape(-1)[[3, 7, 11]]))
+    base = {p: float(np.linalg.norm(np.stack([np.asarray(r, float) for r in T])[:3, 3]))
             for p, T in zip(pairs.pair_id, pairs.cam2_from_cam1)}
     df["baseline_m"] = df.pair_id.map(base)
     boxes = A.per_box(df)
@@ -150,9 +150,11 @@ def _pipeline(name: str, world_pkg: str, pkg_path: Path | None, args) -> dict:
     t = time.perf_counter()
     release = build.main(world, out / "release", conf=conf, work_dir=work, overwrite=True, progress=False)
     times["build_s"] = time.perf_counter() - t
-    t = time.perf_counter()
-    results = run.main(release, world, "sift", out / "results" / "sift.parquet", workers=args.workers, overwrite=True)
-    times["eval_s"] = time.perf_counter() - t
+    results = out / "results" / "sift.parquet"
+    if not results.is_file():  # like the world: kept in --out, redone after --fresh
+        t = time.perf_counter()
+        results = run.main(release, world, "sift", results, workers=args.workers, overwrite=True)
+        times["eval_s"] = time.perf_counter() - t
     m = _measure(world, release, results, work, conf)
     m["times"] = times
     return m
