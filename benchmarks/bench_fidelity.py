@@ -396,7 +396,8 @@ def main(argv=None) -> int:
     ap.add_argument("--tol-rel", type=float, default=0.005, help="exact visibility: relative slack at the hit")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rebuild", action="store_true", help="rebuild releases that exist in --work")
-    ap.add_argument("--json", default="benchmarks/results/fidelity.json", help="write results here ('' = no file)")
+    ap.add_argument("--json", default=str(Path(__file__).resolve().parent / "results" / "fidelity.json"),
+                    help="write results here ('' = no file; default benchmarks/results/fidelity.json)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     work = Path(args.work)
