@@ -31,23 +31,34 @@ from rubik_dataset.errors import ConfigError, RubikError
 
 @ray.remote(num_cpus=0)
 class _Attempts:
-    """Counts the starts of every unit: a unit started more than once was retried."""
+    """Counts the starts of every unit: a unit started more than once was retried. Also knows
+    which worker process runs which unit (fault-injection tests kill one of those)."""
 
     def __init__(self):
         self.starts: dict[str, int] = defaultdict(int)
+        self.running: dict[int, str] = {}
 
-    def start(self, key: str) -> None:
+    def start(self, key: str, pid: int) -> None:
         self.starts[key] += 1
+        self.running[pid] = key
+
+    def finish(self, pid: int) -> None:
+        self.running.pop(pid, None)
+
+    def running_pids(self, stage: str) -> list[int]:
+        return [pid for pid, key in self.running.items() if key.startswith(f"{stage}#")]
 
     def retries(self, prefix: str) -> int:
         return sum(n - 1 for k, n in self.starts.items() if k.startswith(prefix) and n > 1)
 
 
-def _run_unit(fn, item, key: str, attempts):
-    # waited for (one round trip per unit): a start sent fire-and-forget can die unsent with a
-    # worker killed right after, and the retry would go uncounted (seen under load)
-    ray.get(attempts.start.remote(key))
-    return timed_call(fn, item)
+def _run_unit(fn_box, item, key: str, attempts):
+    # the start is recorded (and waited for) before the unit's function is fetched: unpickling it
+    # imports the package (seconds in a fresh worker), and a worker killed then is retried too
+    ray.get(attempts.start.remote(key, os.getpid()))
+    out = timed_call(ray.get(fn_box[0]), item)
+    attempts.finish.remote(os.getpid())
+    return out
 
 
 class _Actor:
@@ -57,8 +68,10 @@ class _Actor:
         self.worker = worker_cls(*args)
 
     def run(self, item, key: str, attempts):
-        ray.get(attempts.start.remote(key))
-        return timed_call(self.worker, item)
+        ray.get(attempts.start.remote(key, os.getpid()))
+        out = timed_call(self.worker, item)
+        attempts.finish.remote(os.getpid())
+        return out
 
 
 def _unwrap(err: Exception) -> Exception:
@@ -110,6 +123,10 @@ class RayExecutor:
         cpus = ray.cluster_resources().get("CPU", 0) if ray.is_initialized() else 0
         return f"ray ({'local instance' if self.address is None else self.address}, {int(cpus)} CPUs)"
 
+    def running_unit_pids(self, stage: str) -> list[int]:
+        """PIDs of the worker processes inside a unit of `stage` now (its start recorded)."""
+        return ray.get(self._attempts.running_pids.remote(stage))
+
     def _prefix(self, stage: str) -> str:
         self._seq += 1
         return f"{stage}#{self._seq}/"
@@ -122,7 +139,8 @@ class RayExecutor:
         task = ray.remote(_run_unit).options(num_cpus=max(1, int(cpus)), name=f"rubik.{stage or 'unit'}",
                                              max_retries=self.max_retries if retries is None else retries)
         fn_ref = ray.put(fn)
-        pending = {task.remote(fn_ref, it, f"{prefix}{k}", self._attempts): k for k, it in enumerate(items)}
+        # fn_ref inside a list: Ray does not resolve it before the task body runs (see _run_unit)
+        pending = {task.remote([fn_ref], it, f"{prefix}{k}", self._attempts): k for k, it in enumerate(items)}
         st.workers = max(st.workers, int(ray.cluster_resources().get("CPU", 1) // max(1, int(cpus))))
         try:
             while pending:
@@ -180,19 +198,3 @@ class RayExecutor:
 
     def summary(self) -> dict:
         return {k: v.to_json() for k, v in self.stats.items() if k}
-
-
-def worker_pids(stage: str) -> list[int]:
-    """PIDs of this machine's Ray worker processes currently running a unit of `stage` (their
-    process title is `ray::rubik.<stage>`): what a fault-injection test kills."""
-    pids = []
-    for p in os.listdir("/proc"):
-        if p.isdigit():
-            try:
-                with open(f"/proc/{p}/cmdline", "rb") as f:
-                    cmd = f.read().replace(b"\0", b" ").decode(errors="replace")
-            except OSError:
-                continue
-            if f"ray::rubik.{stage}" in cmd:
-                pids.append(int(p))
-    return pids

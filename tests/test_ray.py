@@ -19,7 +19,7 @@ import pytest
 ray = pytest.importorskip("ray")  # an optional extra; `make install` installs it
 
 from rubik_dataset.builder import build, lift  # noqa: E402
-from rubik_dataset.builder.ray_executor import RayExecutor, worker_pids  # noqa: E402
+from rubik_dataset.builder.ray_executor import RayExecutor  # noqa: E402
 from rubik_dataset.testing import TEST_CONFIG  # noqa: E402
 
 pytestmark = pytest.mark.slow
@@ -64,7 +64,7 @@ def test_a_killed_worker_is_retried_and_the_release_is_identical(release_dir, wo
     def killer():  # kill a worker that has been in a dense unit for a while: mid-computation
         deadline, seen = time.time() + 240, set()
         while time.time() < deadline and not killed:
-            running = set(worker_pids("dense"))
+            running = set(ray_executor.running_unit_pids("dense"))
             for pid in running & seen:
                 try:
                     os.kill(pid, signal.SIGKILL)
