@@ -49,7 +49,7 @@ from rubik_dataset.geometry import camera_center
 from rubik_dataset.schema import MAT3, MAT4, matrices_from_arrow
 from rubik_dataset.stage import DONE_FILE, StageDir
 
-LIFT_FORMAT = "3"  # bump when the outputs change meaning; part of config_key
+LIFT_FORMAT = "4"  # bump when the outputs change meaning; part of config_key (4: points filtered after the final BA)
 POSES_FILE = "poses.parquet"
 STATS_FILE = DONE_FILE  # a scene's stats are its done marker
 MODEL_DIR = "colmap"

@@ -371,6 +371,12 @@ def final_bundle_adjustment(rec, mapping, opts: SfmOptions) -> None:
     config.fix_gauge(pycolmap.BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD)
     adjuster = pycolmap.create_default_bundle_adjuster(ba, config, rec)
     adjuster.solve()
+    # under a robust loss an outlier point is nearly free to wander (behind a camera, to
+    # infinity: a mean reprojection error of 4e149 px was seen once); drop what COLMAP's mapper
+    # drops after each global BA, with its thresholds
+    obs = pycolmap.ObservationManager(rec)
+    obs.filter_observations_with_negative_depth()
+    obs.filter_all_points3D(mapping.mapper.filter_max_reproj_error, mapping.mapper.filter_min_tri_angle)
     rec.update_point_3d_errors()  # the points' stored errors (mean_reprojection_error) are the mapper's
 
 
