@@ -7,6 +7,8 @@ iterates.
 
     python benchmarks/bench_loaders_scale.py --base demo/release --rows 10000000
     python benchmarks/bench_loaders_scale.py --rows 1000000 --out /tmp/r1m     # smaller, keep it
+    python benchmarks/bench_loaders_scale.py --out /tmp/r10m --write-only      # write now (~45 min) ...
+    python benchmarks/bench_loaders_scale.py --out /tmp/r10m --reuse           # ... measure when idle
 
 Rows: every row of the base release is copied with new image names (a `-rNNNNNNN` suffix,
 so pair ids stay `make_pair_id(image1, image2)` and unique) and its label maps, criteria,
@@ -131,16 +133,22 @@ def main() -> int:
     ap.add_argument("--rows", type=int, default=10_000_000)
     ap.add_argument("--out", type=Path, default=None, help="where to write it (default: a temp folder, removed)")
     ap.add_argument("--reuse", action="store_true", help="measure an existing --out without rewriting it")
+    ap.add_argument("--write-only", action="store_true",
+                    help="write --out and stop (measure it later with --reuse, on an idle machine)")
     ap.add_argument("--blob-bytes", type=int, default=1000,
                     help="random bytes appended to each label-map PNG so copies stay distinct (default 1000: "
                          "about the size of a 400×225 label PNG)")
     args = ap.parse_args()
+    if (args.write_only or args.reuse) and args.out is None:
+        ap.error("--write-only and --reuse need --out")
     out = args.out or Path(tempfile.mkdtemp(prefix="rubik_scale_")) / "release"
     if not args.reuse:
         wall = write_big_release(args.base, out, args.rows, args.blob_bytes)
         size = sum(p.stat().st_size for p in out.rglob("*.parquet"))
         print(f"[write] {args.rows:,} pairs from {args.base}: {wall:.0f} s ({args.rows / wall:,.0f} pairs/s), "
               f"{size / 1e9:.2f} GB of Parquet ({size / args.rows:.0f} B/pair)", flush=True)
+    if args.write_only:
+        return 0
     targets = {"load_rubik": 2.0, "RubikPairs": 5.0}
     for name, code in PROBES.items():
         if name.startswith("verify"):

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import shutil
 import statistics
@@ -49,6 +50,8 @@ from rubik_dataset.world import synth
 TEST_SPLIT = {"scenes": 85, "images_per_scene": 1400, "candidates": 4.2e6, "released_pairs": 33 * 500}
 TRAIN_SPLIT = {"scenes": 700, "images_per_scene": 1400, "candidates": 4.2e6 * 700 / 85, "released_pairs": 33 * 5000}
 CLUSTER = {"nodes": 16, "cores_per_node": 32, "gpus": 8}
+UNIT_LIFT = {"min_extent_m": 0.5}  # the default lift otherwise
+LIFT_THREADS = 2  # COLMAP threads per scene (SfmOptions.num_threads): a lift task's CPU request
 
 
 def _timed(fn):
@@ -70,7 +73,9 @@ def unit_lift(tmp: Path, duration: float) -> dict:
                                                        duration=duration, workers=2, progress=False))
         n = len(json.loads((world / "v1.0-synth" / "sample_data.json").read_text()))
         c0 = _children_cpu()
-        stats, wall, cpu = _timed(lambda: lift.main(world, tmp / f"lift-{w}", progress=False))
+        # a 0.5 s scene spans ~1.3 m (the ego may be stopping): below the lift's 2 m gate against
+        # static vehicles, which is about fixing the scale, not about cost; the units below need the scene
+        stats, wall, cpu = _timed(lambda: lift.main(world, tmp / f"lift-{w}", conf=UNIT_LIFT, progress=False))
         st = next(iter(stats.values()))
         out[f"{w}x{h}"] = {"images": n, "render_s_per_image": t_render / n, "lift_s_per_image": wall / n,
                            "lift_cpu_s_per_image": (cpu + _children_cpu() - c0) / n, "status": st["status"],
@@ -159,9 +164,9 @@ def unit_covisibility(world: Path, lifted: Path, tmp: Path, batch: int = 64, rou
 
 def unit_release_bytes(world: Path, lifted: Path, tmp: Path) -> dict:
     work = tmp / "work-bytes"
-    shutil.copytree(lifted, build.lift_folder(work, build.BuildConfig(split=None, scenes="all")))
     conf = build.BuildConfig(split=None, scenes="all", depth="truth", resolution=(400, 225), pairs_per_box=20,
-                             device="cpu", version="0.0.0-bench")
+                             device="cpu", version="0.0.0-bench", lift=UNIT_LIFT)
+    shutil.copytree(lifted, build.lift_folder(work, conf))
     rel = build.main(world, tmp / "release-bytes", conf, work_dir=work, progress=False, overwrite=True)
     man = json.loads((rel / "manifest.json").read_text())
     n = man["counts"]["pairs"]
@@ -225,6 +230,7 @@ def _fmt_h(s: float) -> str:
 
 def projection(units: dict, gpu_rate: float, lift_scaling: float) -> dict:
     lift_cpu = units["lift"]["1600x900"]["lift_cpu_s_per_image"]  # CPU-seconds per image at native size
+    lift_wall = units["lift"]["1600x900"]["lift_s_per_image"]  # wall per image of one scene, LIFT_THREADS threads
     truth = units["depth"]["truth"]["s_per_image"]
     dav2_entry = units["depth"].get("depth-anything-v2-large (random init)", {})
     dav2, dav2_threads = dav2_entry.get("s_per_image"), dav2_entry.get("threads", 1)
@@ -238,8 +244,13 @@ def projection(units: dict, gpu_rate: float, lift_scaling: float) -> dict:
         cluster = f"{CLUSTER['nodes']} × {CLUSTER['cores_per_node']} cores + {CLUSTER['gpus']} GPUs"
         for machine, cores, gpus in (("this machine (2 cores)", 2, 0),
                                      (cluster, CLUSTER["nodes"] * CLUSTER["cores_per_node"], CLUSTER["gpus"])):
-            # lift: scenes are independent tasks; the measured 1 -> 2 worker speed-up gives the efficiency
-            lift_s = images * lift_cpu / (cores * lift_scaling / 2)
+            # lift: scenes are independent tasks of LIFT_THREADS threads each; the measured 1 -> 2 worker
+            # speed-up gives the efficiency. A scene is one task, so the stage takes at least
+            # ceil(scenes / task slots) scene lifts one after the other, each at the measured wall time
+            # per image (with fewer scenes than slots the cluster waits for its longest scene)
+            cpu_bound = images * lift_cpu / (cores * lift_scaling / 2)
+            waves = math.ceil(split["scenes"] / max(1, cores // LIFT_THREADS))
+            lift_s = max(cpu_bound, waves * split["images_per_scene"] * lift_wall)
             if gpus:
                 depth_s = images * 2 / (gpus * gpu_rate)  # UniDepth + DAv2 per image
             else:  # two ViT-L models per image, CPU-seconds = wall × the threads it ran on
@@ -252,7 +263,10 @@ def projection(units: dict, gpu_rate: float, lift_scaling: float) -> dict:
                                           "total_s": total, "bound": bound}
             print(f"{name:<8} {machine:<28} {_fmt_h(lift_s):>10} {_fmt_h(depth_s):>17} {_fmt_h(cov_s):>14} "
                   f"{_fmt_h(total):>10}  {bound}")
-    print(f"(lift: {lift_cpu:.2f} CPU-s/image at 1600×900 measured; depth on CPU: the ViT-L cost measured here ×2 "
+    print(f"(lift: {lift_cpu:.2f} CPU-s/image and {lift_wall:.2f} s/image wall per scene at 1600×900 measured on a "
+          f"{units['lift']['1600x900']['images']}-image scene, one scene per {LIFT_THREADS}-thread task, linear in "
+          "images: a lower bound, mapping grows faster than linearly with a scene's size; "
+          "depth on CPU: the ViT-L cost measured here ×2 "
           f"models; depth on GPU: ASSUMED {gpu_rate:g} images/s per GPU per model, not measured; co-visibility: "
           f"{cov:.0f} pairs per core-second measured; sampling and writing the release (driver, ~16.5 k / "
           f"165 k pairs) take seconds to minutes and are left out)")

@@ -142,23 +142,18 @@ class RayExecutor:
         # fn_ref inside a list: Ray does not resolve it before the task body runs (see _run_unit)
         pending = {task.remote([fn_ref], it, f"{prefix}{k}", self._attempts): k for k, it in enumerate(items)}
         st.workers = max(st.workers, int(ray.cluster_resources().get("CPU", 1) // max(1, int(cpus))))
-        try:
+
+        def finished():
             while pending:
                 done, _ = ray.wait(list(pending), num_returns=1)
-                ref = done[0]
-                pending.pop(ref)
-                try:
-                    out, cpu = ray.get(ref)
-                except ray.exceptions.RayTaskError as e:
-                    raise _unwrap(e) from None
-                st.cpu_s += cpu
-                st.units += 1
-                yield out
-        finally:
-            for ref in pending:  # a failure (or the caller stopping early) cancels what is left
+                pending.pop(done[0])
+                yield lambda ref=done[0]: ray.get(ref)
+
+        def cancel_rest():  # a failure (or the caller stopping early) cancels what is left
+            for ref in pending:
                 ray.cancel(ref, force=True)
-            st.retries += ray.get(self._attempts.retries.remote(prefix))
-            st.wall_s += time.perf_counter() - t0
+
+        yield from self._collect(st, prefix, t0, finished(), cancel_rest)
 
     def map_stateful(self, worker_cls, args: tuple, items, *, gpu=False, stage: str = "", pool_size: int | None = None):
         items = list(items)
@@ -179,20 +174,34 @@ class RayExecutor:
         actors = [actor_cls.remote(worker_cls, args) for _ in range(n)]
         st.workers = max(st.workers, n)
         pool = ActorPool(actors)
-        try:
-            for k, it in enumerate(items):
-                pool.submit(lambda a, v: a.run.remote(v[1], f"{prefix}{v[0]}", self._attempts), (k, it))
+        for k, it in enumerate(items):
+            pool.submit(lambda a, v: a.run.remote(v[1], f"{prefix}{v[0]}", self._attempts), (k, it))
+
+        def finished():
             while pool.has_next():
+                yield pool.get_next_unordered
+
+        def kill_actors():
+            for a in actors:
+                ray.kill(a)
+
+        yield from self._collect(st, prefix, t0, finished(), kill_actors)
+
+    def _collect(self, st: StageStats, prefix: str, t0: float, finished, cleanup):
+        """Yield each unit's output as it finishes (`finished` yields a getter per unit) and add
+        its CPU-seconds to the stage's stats; however the caller stops (a failure, an early
+        break), `cleanup` runs and the stage's retries and wall time are recorded."""
+        try:
+            for get in finished:
                 try:
-                    out, cpu = pool.get_next_unordered()
+                    out, cpu = get()
                 except ray.exceptions.RayTaskError as e:
                     raise _unwrap(e) from None
                 st.cpu_s += cpu
                 st.units += 1
                 yield out
         finally:
-            for a in actors:
-                ray.kill(a)
+            cleanup()
             st.retries += ray.get(self._attempts.retries.remote(prefix))
             st.wall_s += time.perf_counter() - t0
 

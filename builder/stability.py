@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from rubik_dataset.builder.criteria import LabelParams, SceneMaps
@@ -69,6 +70,10 @@ class StabilityConf:
         return asdict(self)
 
 
+# pairs per box_stability call (its kernel calls batch their draws further)
+PAIRS_PER_CALL = 64
+
+
 def pair_seed(pair_id: str) -> int:
     return int(str(pair_id)[:16], 16)
 
@@ -86,19 +91,22 @@ def stability_of(rows: dict, scenes: dict, depth_cache: Path, params: LabelParam
             idx = np.nonzero(np.asarray(rows["scene"]) == scene)[0]
             maps = SceneMaps(scenes[scene], depth_cache, device,
                              subset=np.concatenate([rows["i"][idx], rows["j"][idx]]))
-            for s in idx:
-                a, b = int(maps.local[rows["i"][s]]), int(maps.local[rows["j"][s]])
-                rel = relative_pose(maps.T[a:a + 1], maps.T[b:b + 1])
-                st = box_stability(maps.depth[a:a + 1], maps.depth[b:b + 1], maps.K[a:a + 1], maps.K[b:b + 1], rel,
-                                   maps.normals[a:a + 1], maps.normals[b:b + 1],
+            for c in range(0, len(idx), PAIRS_PER_CALL):
+                s = idx[c:c + PAIRS_PER_CALL]
+                a = torch.as_tensor(maps.local[np.asarray(rows["i"])[s]], device=maps.device)
+                b = torch.as_tensor(maps.local[np.asarray(rows["j"])[s]], device=maps.device)
+                # per-pair seeds: each pair's draws are those of a call on it alone
+                st = box_stability(maps.depth[a], maps.depth[b], maps.K[a], maps.K[b],
+                                   relative_pose(maps.T[a], maps.T[b]), maps.normals[a], maps.normals[b],
                                    rot_sigma_deg=conf.rot_sigma_deg, trans_sigma_m=conf.trans_sigma_m,
                                    depth_scale_sigma=conf.depth_scale_sigma, n_draws=conf.draws,
-                                   seed=pair_seed(rows["pair_id"][s]), boxes=boxes, options=opts)
-                out["box_stability"][s] = st.box_stability[0]
-                out["overlap_pct_std"][s] = st.std["overlap_pct"][0]
-                out["scale_ratio_std"][s] = st.std["scale_ratio"][0]
-                out["viewpoint_deg_std"][s] = st.std["viewpoint_deg"][0]
-                bar.update(1)
+                                   seed=[pair_seed(p) for p in np.asarray(rows["pair_id"])[s]], boxes=boxes,
+                                   options=opts)
+                out["box_stability"][s] = st.box_stability
+                out["overlap_pct_std"][s] = st.std["overlap_pct"]
+                out["scale_ratio_std"][s] = st.std["scale_ratio"]
+                out["viewpoint_deg_std"][s] = st.std["viewpoint_deg"]
+                bar.update(len(s))
     return out
 
 

@@ -22,9 +22,12 @@ from rubik_dataset.world import synth
 DEMO_METHODS = ("sift", "oracle")
 # Small enough for ~10 minutes on 2 cores: 2 scenes × 3 s × 12 Hz × 6 cameras = 432 images.
 DEMO_WORLD = dict(width=400, height=225, duration=3.0, workers=2)
-# The demo's build: exact depth, maps at 200×113, 20 pairs per box.
+# The demo's build: exact depth, maps at 200×113, 20 pairs per box. The two scenes are lifted
+# side by side with one COLMAP thread each: the incremental mapper is mostly serial, so two
+# one-thread lifts use both cores where one two-thread lift leaves one idle (the thread count
+# is not part of the lift's key: the cache is the default lift's).
 DEMO_CONFIG = dict(split=None, scenes="all", depth="truth", resolution=(200, 113), pairs_per_box=20,
-                   version="0.0.0-demo")
+                   version="0.0.0-demo", workers=2, lift={"num_threads": 1})
 
 
 @contextmanager

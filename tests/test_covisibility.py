@@ -148,19 +148,28 @@ def _box_scene(c2x):
     return D1, D2, N, patch1, patch2
 
 
-def test_occluding_box_labels():
-    c2x = 1.05  # shifts of 5.25 px (background) and 10.5 px (patch): no pixel lands on a border
-    T = pose_from_centre(np.eye(3), [c2x, 0, 0])
+def _step_taps(c2x):
+    """The depth step of _box_scene seen from camera 2 at (c2x, 0, 0): per image-1 pixel, whether
+    it projects inside image 2, its bilinear weights and, for each of its four taps, whether
+    the tap is on the patch."""
     D1, D2, N, patch1, patch2 = _box_scene(c2x)
-    lab1, lab2 = covisibility_maps(D1, D2, K, K, T, N, N)
-    # where each image-1 pixel lands in image 2, and what its 4 bilinear taps see
     X2 = D1[..., None] * rays() - [c2x, 0, 0]
     u2 = F * X2[..., 0] / X2[..., 2] + K[0, 2]
     v2 = F * X2[..., 1] / X2[..., 2] + K[1, 2]
     inside = (u2 >= 0) & (u2 <= W - 1)
     u0 = np.clip(np.floor(np.where(inside, u2, 0)), 0, W - 2).astype(int)
     v0 = np.clip(np.floor(v2), 0, H - 2).astype(int)
+    fu, fv = np.where(inside, u2, 0) - u0, v2 - v0
     taps = np.stack([patch2[v0, u0], patch2[v0, u0 + 1], patch2[v0 + 1, u0], patch2[v0 + 1, u0 + 1]])
+    weights = np.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv])
+    return D1, D2, N, patch1, inside, taps, weights, X2
+
+
+def test_occluding_box_labels():
+    c2x = 1.05  # shifts of 5.25 px (background) and 10.5 px (patch): no pixel lands on a border
+    T = pose_from_centre(np.eye(3), [c2x, 0, 0])
+    D1, D2, N, patch1, inside, taps, _, _ = _step_taps(c2x)  # where each pixel lands, what its 4 taps see
+    lab1, lab2 = covisibility_maps(D1, D2, K, K, T, N, N)
     all_patch, no_patch = taps.all(0), ~taps.any(0)
     bg = ~patch1
     expect_occluded = inside & bg & all_patch  # background hidden behind the patch from camera 2
@@ -813,23 +822,6 @@ def test_ray_normal_threshold():
         assert len(np.unique(axis[inside])) == 2  # the two tests disagree on part of the image
 
 
-def _step_taps(c2x):
-    """The depth step of _box_scene seen from camera 2 at (c2x, 0, 0): per image-1 pixel, whether
-    it projects inside image 2, its bilinear weights and, for each of its four taps, whether
-    the tap is on the patch."""
-    D1, D2, N, patch1, patch2 = _box_scene(c2x)
-    X2 = D1[..., None] * rays() - [c2x, 0, 0]
-    u2 = F * X2[..., 0] / X2[..., 2] + K[0, 2]
-    v2 = F * X2[..., 1] / X2[..., 2] + K[1, 2]
-    inside = (u2 >= 0) & (u2 <= W - 1)
-    u0 = np.clip(np.floor(np.where(inside, u2, 0)), 0, W - 2).astype(int)
-    v0 = np.clip(np.floor(v2), 0, H - 2).astype(int)
-    fu, fv = np.where(inside, u2, 0) - u0, v2 - v0
-    taps = np.stack([patch2[v0, u0], patch2[v0, u0 + 1], patch2[v0 + 1, u0], patch2[v0 + 1, u0 + 1]])
-    weights = np.stack([(1 - fu) * (1 - fv), fu * (1 - fv), (1 - fu) * fv, fu * fv])
-    return D1, D2, N, patch1, inside, taps, weights, X2
-
-
 def test_depth_sampling_at_a_depth_step():
     """A fronto-parallel patch (Z = 5) over a background plane (Z = 10), camera 2 moved
     sideways: labels of image 1 under each sampling against their closed forms. 'taps' keeps
@@ -1072,6 +1064,27 @@ def test_box_stability_draws_are_the_documented_perturbations(monkeypatch):
         assert (other.box_stability == st.box_stability).all()
     assert not np.array_equal(cv.box_stability(D1, D2, K, K, T, N1, N2, **{**kw, "seed": 8}).draws["scale_ratio"],
                               st.draws["scale_ratio"])
+
+
+def test_box_stability_per_pair_seeds_do_not_depend_on_the_batch():
+    """With one seed per pair, a batch gives each pair exactly what a call on it alone gives
+    (the builder seeds each pair by its pair id and batches the pairs of a scene)."""
+    scenes = [_random_scene(s) for s in (41, 42, 43)]
+    D1, D2, T, N1, N2 = (np.stack(x) for x in zip(*scenes))
+    kw = dict(rot_sigma_deg=0.5, trans_sigma_m=0.1, depth_scale_sigma=0.02, depth_noise_sigma=0.02,
+              depth_noise_px=16, n_draws=5)
+    seeds = [2**63 + 11, 5, 2**40]
+    batch = cv.box_stability(D1, D2, K, K, T, N1, N2, seed=seeds, **kw)
+    for b, seed in enumerate(seeds):
+        alone = cv.box_stability(D1[b:b + 1], D2[b:b + 1], K, K, T[b:b + 1], N1[b:b + 1], N2[b:b + 1],
+                                 seed=seed, **kw)
+        for c in ("overlap_pct", "scale_ratio", "viewpoint_deg"):
+            np.testing.assert_allclose(batch.draws[c][b], alone.draws[c][0], rtol=1e-12, atol=1e-12)
+        assert batch.box_stability[b] == alone.box_stability[0]
+    shared = cv.box_stability(D1, D2, K, K, T, N1, N2, seed=5, **kw)  # one generator for the batch
+    assert not np.array_equal(shared.draws["scale_ratio"][0], batch.draws["scale_ratio"][0])
+    with pytest.raises(ValueError, match="one per pair"):
+        cv.box_stability(D1, D2, K, K, T, N1, N2, seed=[1, 2], **kw)
 
 
 def test_box_stability_smooth_depth_noise_and_bad_input():

@@ -98,3 +98,17 @@ def test_sampler_reads_boxes_from_release_datasets(release_dir, tmp_path, monkey
     s = CurriculumSampler(ds, start=1, seed=0)
     assert s.order == sorted(set(boxes.tolist()))
     assert set(boxes[list(s)].tolist()) == {s.order[0]}
+
+
+@pytest.mark.parametrize("ids", [np.arange(1, 34), np.array([-3, 0, 7]), np.array([0, 2**20, 5])])
+def test_box_members_groups_items_by_box_in_index_order(ids):
+    """The radix-sort grouping (and its general fallback for a wide id range) against the
+    definition: the indices of each box's items, ascending."""
+    from rubik_dataset.loaders.curriculum import box_members
+
+    boxes = np.random.default_rng(3).choice(ids, 5000)
+    members = box_members(boxes)
+    assert sorted(members) == sorted(set(boxes.tolist()))
+    for b, idx in members.items():
+        assert np.array_equal(idx, np.nonzero(boxes == b)[0])
+    assert box_members(np.zeros(0, np.int64)) == {}

@@ -16,7 +16,10 @@ options) and the box assignment (`boxes.assign_bins` / `assign_box`):
   a global scale leaves them unchanged, smooth noise changes them little).
 The draws come from numpy.random.default_rng(seed) in a fixed order (ω, δt, z, then the noise
 grids of image 1 and 2, each (B, N, ...)), so results depend on the seed and the batch, not
-on the backend or how the draws are split over kernel calls.
+on the backend or how the draws are split over kernel calls. With one seed per pair
+(`seed=` a sequence of B ints) pair b's draws come from its own default_rng(seed[b]) in the
+same order, so a batch gives each pair exactly what a call on that pair alone gives (the
+builder seeds each pair by its pair id and batches them).
 
 Cost: the draws of many pairs share one kernel call (`max_pairs_per_call` draws each). The
 draws reuse the pair's depth maps and normals (kernel row indices), and a global depth scale
@@ -105,6 +108,22 @@ def _noised(d: torch.Tensor, z: np.ndarray, sigma: np.ndarray, N: int) -> torch.
     return m.mul_(d[:, None]).reshape(b * N, H, W)
 
 
+def _standard_normals(seed, B: int, shapes: dict) -> dict:
+    """Standard normal arrays (B, *shape) in the order of `shapes`: from one generator for an
+    int seed, or from one generator per pair for B seeds (each pair's arrays are then those
+    of a batch of one with its seed)."""
+    if np.ndim(seed) == 0:
+        rng = np.random.default_rng(int(seed))
+        return {k: rng.standard_normal((B, *shape)) for k, shape in shapes.items()}
+    # not via np.asarray: seeds >= 2**63 mixed with small ones would become float64
+    seeds = [int(x) for x in (seed.tolist() if isinstance(seed, (np.ndarray, torch.Tensor)) else seed)]
+    if len(seeds) != B or np.ndim(seed) != 1:
+        raise ValueError(f"seed: expected an int or one per pair ({B},), got {len(seeds)} of them")
+    rngs = [np.random.default_rng(x) for x in seeds]
+    per_pair = [{k: rng.standard_normal((1, *shape)) for k, shape in shapes.items()} for rng in rngs]
+    return {k: np.concatenate([d[k] for d in per_pair]) for k in shapes}
+
+
 def _spreads(x: np.ndarray):
     with warnings.catch_warnings(), np.errstate(invalid="ignore"):
         warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows give NaN
@@ -121,12 +140,13 @@ def _criteria(inp: Inputs):
 
 def box_stability(depth1, depth2, K1, K2, cam2_from_cam1, normals1=None, normals2=None, *,
                   rot_sigma_deg=0.0, trans_sigma_m=0.0, depth_scale_sigma=0.0, depth_noise_sigma=0.0,
-                  depth_noise_px: float = 32.0, n_draws: int = 16, seed: int = 0, boxes=None,
+                  depth_noise_px: float = 32.0, n_draws: int = 16, seed=0, boxes=None,
                   options: LabelOptions | None = None, max_pairs_per_call: int = 256) -> BoxStability:
     """Box stability and criteria spreads of each pair under `n_draws` random perturbations
     (module docstring). Inputs as `pair_criteria` (normals computed from depth when not
     given); rot_sigma_deg, trans_sigma_m: a number or one per pair (B,); depth_scale_sigma,
-    depth_noise_sigma: a number, one per pair (B,) or one per image (B, 2); boxes: the box
+    depth_noise_sigma: a number, one per pair (B,) or one per image (B, 2); seed: an int, or
+    one per pair (B,) for draws independent of the batch (module docstring); boxes: the box
     set (default: the paper's); options: the label options (default: the paper's)."""
     if isinstance(n_draws, bool) or not isinstance(n_draws, (int, np.integer)) or n_draws < 1:
         raise ValueError(f"n_draws: expected a positive int, got {n_draws!r}")
@@ -139,14 +159,17 @@ def box_stability(depth1, depth2, K1, K2, cam2_from_cam1, normals1=None, normals
     rot, trans = _sigma(rot_sigma_deg, "rot_sigma_deg", B), _sigma(trans_sigma_m, "trans_sigma_m", B)
     s_scale = _sigma(depth_scale_sigma, "depth_scale_sigma", B, per_image=True)
     s_noise = _sigma(depth_noise_sigma, "depth_noise_sigma", B, per_image=True)
-    rng = np.random.default_rng(seed)
-    omega = rng.standard_normal((B, N, 3)) * np.radians(rot)[:, None, None]
-    dt = rng.standard_normal((B, N, 3)) * trans[:, None, None]
-    scale = np.exp(rng.standard_normal((B, N, 2)) * s_scale[:, None, :])
-    noisy = bool((s_noise > 0).any())
+    shapes = {"omega": (N, 3), "dt": (N, 3), "scale": (N, 2)}
+    if bool((s_noise > 0).any()):
+        shapes.update(z1=(N, _grid(H1, depth_noise_px), _grid(W1, depth_noise_px)),
+                      z2=(N, _grid(H2, depth_noise_px), _grid(W2, depth_noise_px)))
+    z = _standard_normals(seed, B, shapes)
+    omega = z["omega"] * np.radians(rot)[:, None, None]
+    dt = z["dt"] * trans[:, None, None]
+    scale = np.exp(z["scale"] * s_scale[:, None, :])
+    noisy = "z1" in z
     if noisy:
-        z1 = rng.standard_normal((B, N, _grid(H1, depth_noise_px), _grid(W1, depth_noise_px)))
-        z2 = rng.standard_normal((B, N, _grid(H2, depth_noise_px), _grid(W2, depth_noise_px)))
+        z1, z2 = z["z1"], z["z2"]
     # perturbed poses, float64: x2 = dR (R x1 + t) + dt
     T = inp.T.cpu().numpy()
     dR = _rotations(omega)
