@@ -376,6 +376,30 @@ def print_table(title: str, summary: list[dict]) -> None:
               f"{s['box_agreement_pct']:10.1f}% {s['same_box_as_release_pct']:8.1f}% {s['n_pairs']:4d}")
 
 
+PUBLISHED = Path(__file__).resolve().parents[1] / "rubik_dataset" / "data" / "label_fidelity.json"
+# the rows of a release's summary that the dataset card quotes (rubik_dataset/data/label_fidelity.json)
+PUBLISHED_ROWS = {"released": "as released",
+                  "release depth + smooth noise 0.02, true pose, paper": "2 % smooth depth noise, paper test",
+                  "release depth + smooth noise 0.02, true pose, robust": "2 % smooth depth noise, robust test"}
+
+
+def published_summary(results: dict) -> dict:
+    """What every release's card says about its label test (`rubik_dataset.card.fidelity_text`):
+    per preset, the released pairs' box agreement and co-visible IoU against exact visibility."""
+    presets = {}
+    for preset, rel in results["releases"].items():
+        rows = {r["config"]: r for r in rel["summary"]}
+        presets[preset] = {"n_pairs": rows["released"]["n_pairs"],
+                           **{label: {"box_agreement_pct": round(rows[c]["box_agreement_pct"], 1),
+                                      "median_iou": round(rows[c]["median_iou"], 3)}
+                              for c, label in PUBLISHED_ROWS.items() if c in rows}}
+    return {"source": "benchmarks/bench_fidelity.py (benchmarks/results/fidelity.json)",
+            "world": {"scenes": results["scenes"], "seed": results["seed"], "size": results["synth_size"],
+                      "duration_s": results["duration_s"], "maps": results["resolution"], "depth": "truth",
+                      "static": True},  # exact visibility is cast through a static world (no traffic)
+            "presets": presets}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", default="/tmp/rubik-bench-fidelity", help="folder for the world, builds and caches")
@@ -398,6 +422,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rebuild", action="store_true", help="rebuild releases that exist in --work")
     ap.add_argument("--json", default=str(Path(__file__).resolve().parent / "results" / "fidelity.json"),
                     help="write results here ('' = no file; default benchmarks/results/fidelity.json)")
+    ap.add_argument("--publish", action="store_true",
+                    help=f"also write the summary every release's card quotes ({PUBLISHED})")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     work = Path(args.work)
@@ -440,6 +466,9 @@ def main(argv=None) -> int:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(results, default=float) + "\n")
         print(f"wrote {args.json}")
+    if args.publish:
+        PUBLISHED.write_text(json.dumps(published_summary(results), indent=1) + "\n")
+        print(f"wrote {PUBLISHED} (the dataset card's label-fidelity paragraph)")
     return 0
 
 

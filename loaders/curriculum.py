@@ -172,7 +172,7 @@ class CurriculumSampler(Sampler[int]):
         if total > len(idx) and len(idx):  # pad by repeating from the start, as DistributedSampler does
             idx = np.concatenate([idx, np.resize(idx, total - len(idx))])
         idx = idx[:total]
-        return iter(idx[self.rank::self.world_size].tolist())
+        return _as_ints(idx[self.rank::self.world_size])
 
     def __len__(self) -> int:
         n = self.samples_per_epoch if self.samples_per_epoch is not None else \
@@ -182,6 +182,13 @@ class CurriculumSampler(Sampler[int]):
     def __repr__(self) -> str:
         return (f"CurriculumSampler(epoch {self.epoch}: boxes {self.active_boxes()} of {len(self.order)}, "
                 f"{len(self)} indices on rank {self.rank}/{self.world_size})")
+
+
+def _as_ints(idx: np.ndarray, chunk: int = 1 << 16) -> Iterator[int]:
+    """The indices as Python ints, a chunk at a time: an epoch of 10 M indices as one list
+    would hold ~350 MB of int objects before the first batch."""
+    for k in range(0, len(idx), chunk):
+        yield from idx[k:k + chunk].tolist()
 
 
 def _draw(rng: np.random.Generator, pool: np.ndarray, n: int) -> np.ndarray:

@@ -14,7 +14,7 @@ import re
 import yaml
 
 from rubik_dataset import schema
-from rubik_dataset.resources import dataset_card_template
+from rubik_dataset.resources import dataset_card_template, label_fidelity
 
 PLACEHOLDER = re.compile(r"\{\{\s*([a-z_]+)\s*\}\}")
 CONFIGS = (schema.PAIRS_CONFIG, schema.IMAGES_CONFIG, schema.DEPTH_CONFIG)
@@ -150,6 +150,7 @@ def render_card(
         "labels_text": " (the paper's, SPEC §2)" if config.get("labels", "paper") == "paper" else
         " (beyond the paper: normal test against the line of sight, each depth tap tested on its own, "
         "a depth tolerance for pose error; `manifest.json` → `labels`)",
+        "fidelity_text": fidelity_text(config.get("labels", "paper")),
         "stability_text": stability_text(config.get("stability"), config.get("min_box_stability", 0.0), box_counts),
         "pair_columns": column_table(schema.PAIRS_CONFIG),
         "image_columns": column_table(schema.IMAGES_CONFIG),
@@ -161,6 +162,31 @@ def render_card(
     body = render(ctx, template)
     body = re.sub(r"\A---\n.*?\n---\n", "", body, count=1, flags=re.S)  # the template's own front matter, if any
     return front_matter(split, counts, version) + body
+
+
+def fidelity_text(labels: str, fidelity: dict | None = None) -> str:
+    """The card's paragraph on how often this release's label test puts a pair in the box that
+    exact visibility gives: measured where the truth is known (the embedded world), so it
+    describes the method, not this release's scenes."""
+    fid = fidelity or label_fidelity()
+    w, presets = fid["world"], fid["presets"]
+    if labels not in presets:
+        return f"The `{labels}` label test has no published fidelity measurement."
+    this = presets[labels]
+    rel = this["as released"]
+    others = [f"the `{k}` preset: {v['as released']['box_agreement_pct']:g} %"
+              for k, v in presets.items() if k != labels]
+    noise = this.get(f"2 % smooth depth noise, {labels} test")
+    return (f"How far these labels are from exact visibility, measured by `{fid['source'].split()[0]}` on the "
+            f"embedded world where visibility is known exactly (ray cast; {w['scenes']} scene, "
+            f"{w['size'][0]}×{w['size'][1]} images, maps at {w['maps'][0]}×{w['maps'][1]}, exact depth"
+            f"{', a static scene' if w.get('static') else ''}; {this['n_pairs']} released pairs): with the "
+            f"`{labels}` test **{rel['box_agreement_pct']:g} %** of released pairs are in the box exact visibility "
+            f"gives (median co-visible IoU {rel['median_iou']:g}"
+            + "".join(f"; {o}" for o in others)
+            + (f"; with 2 % smooth noise on the depth maps: {noise['box_agreement_pct']:g} %" if noise else "")
+            + "). A property of the label method, not a measurement of this release: estimated depth and "
+            "real scenes (moving objects) move more pairs across box edges; `box_stability` measures it per pair.")
 
 
 def eval_depth_text(n_maps: int, info: dict | None, stored_bytes: int = 0) -> str:

@@ -378,18 +378,26 @@ class Release:
             start += n
         meta = {b"rubik_files": json.dumps(ranges).encode(), b"rubik_release": str(self.dir.resolve()).encode()}
         path.parent.mkdir(parents=True, exist_ok=True)
-        with atomic_output(path) as tmp, pa.OSFile(str(tmp), "wb") as sink, \
-                pa.ipc.new_file(sink, target.with_metadata(meta)) as w:
-            buffer, n = [], 0
-            for f in files:  # a file at a time, in record batches of ~CACHE_BATCH_ROWS: bounded memory,
-                t = conform(pq.read_table(f), config)  # and few chunks for readers to walk
-                buffer.append(t)
-                n += t.num_rows
-                if n >= CACHE_BATCH_ROWS:
+        try:
+            with atomic_output(path) as tmp, pa.OSFile(str(tmp), "wb") as sink, \
+                    pa.ipc.new_file(sink, target.with_metadata(meta)) as w:
+                buffer, n = [], 0
+                for f in files:  # a file at a time, in record batches of ~CACHE_BATCH_ROWS: bounded memory,
+                    t = conform(pq.read_table(f), config)  # and few chunks for readers to walk
+                    buffer.append(t)
+                    n += t.num_rows
+                    if n >= CACHE_BATCH_ROWS:
+                        w.write_table(pa.concat_tables(buffer).combine_chunks())
+                        buffer, n = [], 0
+                if buffer:
                     w.write_table(pa.concat_tables(buffer).combine_chunks())
-                    buffer, n = [], 0
-            if buffer:
-                w.write_table(pa.concat_tables(buffer).combine_chunks())
+        except OSError as e:  # typically a full disk: the cache is about the size of the Parquet files
+            size = sum(f.stat().st_size for f in files)
+            free = shutil.disk_usage(path.parent).free
+            raise ReleaseError(f"{self.dir}: cannot write the memory-mapped cache of its {config} config to "
+                               f"{path.parent} ({e}); it needs at least {size / 1e9:.1f} GB (the size of its "
+                               f"Parquet files; the cache is uncompressed), {free / 1e9:.1f} GB are free there: "
+                               "free space or point RUBIK_CACHE_DIR at a larger disk") from None
         return path
 
     def table(self, config: str = PAIRS_CONFIG, cache: str | os.PathLike | None = None) -> pa.Table:

@@ -24,6 +24,13 @@ def paper_tables() -> dict:
     return json.loads(data_path("paper_tables.json").read_text())
 
 
+@lru_cache(maxsize=None)
+def label_fidelity() -> dict:
+    """How close each label preset comes to exact visibility, measured by
+    benchmarks/bench_fidelity.py on the embedded world (quoted by every release's card)."""
+    return json.loads(data_path("label_fidelity.json").read_text())
+
+
 def dataset_card_template() -> Path:
     for p in _CARD_CANDIDATES:
         if p.exists():

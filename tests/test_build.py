@@ -126,6 +126,28 @@ def test_card_front_matter_and_placeholders():
         card.render({}, template="hello {{ nope }}")
 
 
+def test_card_quotes_the_label_fidelity_of_its_preset():
+    """The card's fidelity paragraph quotes the published measurement of the release's preset,
+    and that file is what bench_fidelity's summary of benchmarks/results/fidelity.json gives
+    (re-run `bench_fidelity.py --publish` when the measurement changes)."""
+    import importlib.util
+
+    from rubik_dataset.resources import label_fidelity
+
+    bench = Path(__file__).resolve().parents[1] / "benchmarks"
+    spec = importlib.util.spec_from_file_location("bench_fidelity", bench / "bench_fidelity.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    measured = json.loads((bench / "results" / "fidelity.json").read_text())
+    assert label_fidelity() == json.loads(json.dumps(mod.published_summary(measured)))
+    fid = label_fidelity()["presets"]
+    for preset, other in (("robust", "paper"), ("paper", "robust")):
+        text = card.fidelity_text(preset)
+        assert f"`{preset}` test **{fid[preset]['as released']['box_agreement_pct']:g} %**" in text
+        assert f"the `{other}` preset: {fid[other]['as released']['box_agreement_pct']:g} %" in text
+    assert "no published fidelity" in card.fidelity_text("exact")
+
+
 # --------------------------------------------------------------------------- end to end
 def test_release_layout_manifest_and_boxes(release_dir):
     man = json.loads((release_dir / schema.MANIFEST_FILE).read_text())

@@ -122,6 +122,39 @@ def test_boxes_json_counts_are_cross_checked(rel_copy):
     assert any("boxes.json says" in e for e in rep.errors), rep.errors
 
 
+def test_a_full_disk_for_the_arrow_cache_is_a_clear_error(rel_copy, tmp_path, monkeypatch):
+    """The memory-mapped cache is about the release's size: a disk that fills up while it is
+    written gives an error naming the release, the folder and RUBIK_CACHE_DIR, and leaves no
+    partial file behind (the next call writes it from the start)."""
+    import errno
+
+    real = pa.ipc.new_file
+
+    def full_disk(sink, schema):
+        writer = real(sink, schema)
+
+        class Full:
+            def __enter__(self):
+                return self
+
+            def __exit__(self, *exc):
+                writer.close()
+
+            def write_table(self, t):
+                raise OSError(errno.ENOSPC, "No space left on device")
+        return Full()
+
+    cache = tmp_path / "cache"
+    monkeypatch.setattr(pa.ipc, "new_file", full_disk)
+    with pytest.raises(ReleaseError, match=r"cannot write the memory-mapped cache.*RUBIK_CACHE_DIR") as e:
+        release_io.open_release(rel_copy).arrow_path(cache=cache)
+    assert str(rel_copy) in str(e.value) and str(cache) in str(e.value)
+    assert list(cache.iterdir()) == []
+    monkeypatch.setattr(pa.ipc, "new_file", real)
+    path = release_io.open_release(rel_copy).arrow_path(cache=cache)
+    assert pa.ipc.open_file(pa.memory_map(str(path))).read_all().num_rows == len(release_io.read_pairs(rel_copy))
+
+
 def test_unknown_box_ids_are_an_error_not_an_empty_dataset(release_dir):
     with pytest.raises(ReleaseError, match=r"boxes \[77\] are not in this release's box set"):
         rb.load_rubik(release_dir, boxes=[1, 77])

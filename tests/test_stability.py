@@ -7,7 +7,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from rubik_dataset import load_rubik
+from rubik_dataset import card, load_rubik
 from rubik_dataset.builder import build, criteria, stability
 from rubik_dataset.errors import ConfigError
 from rubik_dataset.testing import TEST_CONFIG
@@ -69,7 +69,9 @@ def test_release_has_box_stability_and_filters(release_dir, world_root):
     m = json.loads((release_dir / "manifest.json").read_text())
     assert m["labels"]["preset"] == "robust" and m["stability"]["draws"] == 16
     assert any(c.get("median_box_stability") is not None for c in m["boxes"])
-    assert "median box stability" in (release_dir / "README.md").read_text()
+    card_text = (release_dir / "README.md").read_text()
+    assert "median box stability" in card_text
+    assert card.fidelity_text(m["labels"]["preset"]) in card_text  # the preset it was built with
     ds = load_rubik(release_dir, min_box_stability=0.8)
     want = set(t.pair_id[s >= 0.8])
     assert set(ds["pair_id"]) == want and 0 < len(want) < len(t)
