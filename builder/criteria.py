@@ -34,7 +34,7 @@ from rubik_dataset.builder.executors import LocalExecutor
 from rubik_dataset.builder.sample import box_criteria
 from rubik_dataset.caching import write_parquet_atomic
 from rubik_dataset.covisibility import LabelOptions, pair_criteria
-from rubik_dataset.errors import RubikError
+from rubik_dataset.errors import ConfigError, RubikError
 from rubik_dataset.geometry import relative_pose
 from rubik_dataset.stage import StageDir
 
@@ -68,7 +68,7 @@ class LabelParams:
     @classmethod
     def preset(cls, name: str, tau: float = 0.05, eps_deg: float = 5.0) -> LabelParams:
         if name not in LABEL_PRESETS:
-            raise ValueError(f"labels: expected one of {sorted(LABEL_PRESETS)}, got {name!r}")
+            raise ConfigError(f"labels must be one of {sorted(LABEL_PRESETS)}, got {name!r}")
         return cls(tau=tau, eps_deg=eps_deg, **LABEL_PRESETS[name])
 
     def options(self) -> LabelOptions:

@@ -39,7 +39,7 @@ from rubik_dataset.builder.executors import add_executor_arguments, executor_fro
 from rubik_dataset.caching import write_text_atomic
 from rubik_dataset.config import arg_float, arg_int, arg_resolution, format_resolution
 from rubik_dataset.conventions import DEFAULT_RESOLUTION
-from rubik_dataset.errors import ConfigError, InputDataError
+from rubik_dataset.errors import InputDataError
 from rubik_dataset.images import image_size
 from rubik_dataset.release_io import LazyTable, output_lock, write_release
 
@@ -198,10 +198,7 @@ def import_official(json_path, root, out, depth=None, *, split: str = "test", ve
     evaluator (`depth_dtype`). `labels`: the label preset of the criteria and maps, "paper" by
     default (the authors' file was made with the paper's test). Returns `out`."""
     json_path, root, out = Path(json_path), Path(root), Path(out)
-    try:
-        label_params = criteria.LabelParams.preset(labels, tau=tau, eps_deg=eps_deg)
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
+    label_params = criteria.LabelParams.preset(labels, tau=tau, eps_deg=eps_deg)  # ConfigError if unknown
     if not root.is_dir():
         raise InputDataError(f"--root {root} is not a folder: pass the nuScenes root")
     raw = json_path.read_bytes() if json_path.is_file() else None

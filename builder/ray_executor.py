@@ -52,13 +52,19 @@ class _Attempts:
         return sum(n - 1 for k, n in self.starts.items() if k.startswith(prefix) and n > 1)
 
 
-def _run_unit(fn_box, item, key: str, attempts):
-    # the start is recorded (and waited for) before the unit's function is fetched: unpickling it
-    # imports the package (seconds in a fresh worker), and a worker killed then is retried too
+def _recorded(attempts, key: str, get_fn, item):
+    """Run `get_fn()(item)` (timed) as unit `key`: its start is recorded, and waited for, before
+    the function is fetched (unpickling it imports the package, seconds in a fresh worker, and
+    a worker killed then is counted as retried too); its end is recorded however it ends."""
     ray.get(attempts.start.remote(key, os.getpid()))
-    out = timed_call(ray.get(fn_box[0]), item)
-    attempts.finish.remote(os.getpid())
-    return out
+    try:
+        return timed_call(get_fn(), item)
+    finally:
+        attempts.finish.remote(os.getpid())
+
+
+def _run_unit(fn_box, item, key: str, attempts):
+    return _recorded(attempts, key, lambda: ray.get(fn_box[0]), item)
 
 
 class _Actor:
@@ -68,10 +74,7 @@ class _Actor:
         self.worker = worker_cls(*args)
 
     def run(self, item, key: str, attempts):
-        ray.get(attempts.start.remote(key, os.getpid()))
-        out = timed_call(self.worker, item)
-        attempts.finish.remote(os.getpid())
-        return out
+        return _recorded(attempts, key, lambda: self.worker, item)
 
 
 def _unwrap(err: Exception) -> Exception:

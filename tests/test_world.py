@@ -14,7 +14,7 @@ from rubik_dataset import geometry as G
 from rubik_dataset.conventions import CAMERA_CHANNELS
 from rubik_dataset.testing import TEST_PRESET
 from rubik_dataset.world import camera as CAM
-from rubik_dataset.world import plan, rig, synth, tables
+from rubik_dataset.world import noise, plan, rig, synth, tables
 from rubik_dataset.world import raycast as RC
 from rubik_dataset.world import render as Rd
 from rubik_dataset.world import scene as W
@@ -217,9 +217,9 @@ def test_noise_is_deterministic_and_band_limited():
     y = torch.zeros_like(x)
     fine = torch.full_like(x, 1e-3)
     coarse = torch.full_like(x, 10.0)
-    n = Rd.fbm(x, y, 5, 1.0, 5, fine)
-    assert torch.equal(n, Rd.fbm(x, y, 5, 1.0, 5, fine)) and n.std() > 0.1
-    assert Rd.fbm(x, y, 5, 1.0, 5, coarse).abs().max() == 0  # all octaves under 2 px footprint fade out
+    n = noise.fbm(x, y, 5, 1.0, 5, fine)
+    assert torch.equal(n, noise.fbm(x, y, 5, 1.0, 5, fine)) and n.std() > 0.1
+    assert noise.fbm(x, y, 5, 1.0, 5, coarse).abs().max() == 0  # all octaves under 2 px footprint fade out
 
 
 # --------------------------------------------------------------------------- the realism features

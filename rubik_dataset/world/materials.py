@@ -24,7 +24,8 @@ from rubik_dataset.world.noise import blobs, cover, disc, fade, fbm, glyphs, has
 Tensor = torch.Tensor
 
 
-def _rgb(r, g, b, like: Tensor) -> Tensor:
+def rgb(r, g, b, like: Tensor) -> Tensor:
+    """A linear colour (3,) float32 on `like`'s device (the renderer's too)."""
     return torch.tensor([r, g, b], dtype=torch.float32, device=like.device)
 
 
@@ -97,7 +98,7 @@ def _road(x, y, sx, sy, block, fp) -> Tensor:
     crack = (1 - (crack_n.abs() / 0.025).clamp(0, 1)) * fade(0.02, fp) * (fbm(x, y, 19, 0.1, 2, fp) > 0.1)
     stain = blobs(fbm(x, y, 20, 0.45, 3, fp), 0.3, 0.2) * (1 - ((a_abs - W.LANE_WIDTH / 2).abs() / 0.8).clamp(0, 1))
     tone = tone * (1 - 0.45 * crack) * (1 - 0.25 * stain)
-    col = tone[:, None] * _rgb(1.0, 1.0, 1.03, x)
+    col = tone[:, None] * rgb(1.0, 1.0, 1.03, x)
     # manholes and drain gratings
     mc = torch.floor(along / 16.0)
     m_on = _rand(block, 4, mc, (across > 0).long()) < 0.35
@@ -105,13 +106,13 @@ def _road(x, y, sx, sy, block, fp) -> Tensor:
     mv = a_abs - (0.8 + 1.8 * _rand(block, 6, mc))
     lid = disc(mu, mv, 0.32, fp) * m_on
     lid_tex = 0.32 + 0.18 * lines(mu + mv, 0.06, 0.02, fp) + 0.08 * (disc(mu, mv, 0.27, fp) - disc(mu, mv, 0.22, fp))
-    col = _mix(col, (lid_tex * (1 - 0.3 * disc(mu, mv, 0.05, fp)))[:, None] * _rgb(0.95, 0.93, 0.9, x), lid)
+    col = _mix(col, (lid_tex * (1 - 0.3 * disc(mu, mv, 0.05, fp)))[:, None] * rgb(0.95, 0.93, 0.9, x), lid)
     grate = rect(along - (torch.floor(along / 25.0) + 0.5) * 25.0, a_abs - (W.ROAD_HALF - 0.25), 0.4, 0.18, fp)
-    col = _mix(col, (0.12 + 0.25 * lines(along, 0.05, 0.02, fp))[:, None] * _rgb(1, 1, 1, x), grate)
+    col = _mix(col, (0.12 + 0.25 * lines(along, 0.05, 0.02, fp))[:, None] * rgb(1, 1, 1, x), grate)
     # gutter along the kerb
     gutter = cover(a_abs - (W.ROAD_HALF - 0.35), fp)
     g_tone = 0.48 + 0.06 * fbm(x, y, 21, 2.0, 3, fp) - 0.2 * lines(along, 1.5, 0.012, fp)
-    col = _mix(col, g_tone[:, None] * _rgb(1.0, 0.98, 0.95, x), gutter * (1 - grate))
+    col = _mix(col, g_tone[:, None] * rgb(1.0, 0.98, 0.95, x), gutter * (1 - grate))
     # markings, worn: centre dashes, lane edge lines, parking ticks, crosswalks, stop lines, arrows
     wear = ((0.8 + 0.3 * fbm(x, y, 22, 1.5, 3, fp)) * (1 - 0.6 * blobs(fbm(x, y, 23, 9.0, 2, fp), 0.35))).clamp(0, 1)
     away = o_abs > W.ROAD_HALF + 4.4  # markings stop at the crosswalks
@@ -127,7 +128,7 @@ def _road(x, y, sx, sy, block, fp) -> Tensor:
     head = cover(0.5 - av.abs() + 0.6 * au, fp) * cover(-au, fp) * cover(au + 0.9, fp)
     arrow = (head + rect(au - 1.4, av, 1.0, 0.08, fp)).clamp(0, 1) * approach
     paint = (dash + edge + tick + zebra + stop + arrow).clamp(0, 1) * wear
-    return _mix(col, _rgb(0.86, 0.86, 0.82, x), paint)
+    return _mix(col, rgb(0.86, 0.86, 0.82, x), paint)
 
 
 _PAVING = ((0.30, 0.30, 0), (0.40, 0.40, 1), (0.60, 0.30, 1), (0.50, 0.50, 0), (0.25, 0.12, 1))
@@ -162,24 +163,24 @@ def _sidewalk(x, y, sx, sy, block, fp) -> Tensor:
     cu, cv = along - (cc + 0.5) * 9.0, d_curb - (0.8 + 1.2 * _rand(block, 14, cc))
     plate = rect(cu, cv, 0.3, 0.3, fp) * c_on
     tread = 0.35 + 0.12 * lines(cu + cv, 0.05, 0.015, fp) + 0.12 * lines(cu - cv, 0.05, 0.015, fp)
-    col = _mix(col, (tread * (1 - 0.6 * (1 - rect(cu, cv, 0.28, 0.28, fp))))[:, None] * _rgb(1, 0.97, 0.92, x), plate)
+    col = _mix(col, (tread * (1 - 0.6 * (1 - rect(cu, cv, 0.28, 0.28, fp))))[:, None] * rgb(1, 0.97, 0.92, x), plate)
     # kerb stones: granite blocks with joints along the road edge
     kl = 1.0 + 0.3 * _rand(block, 15)
     k_i = torch.floor(along / kl)
     k_tone = 0.66 + 0.12 * (_rand(block, 16, k_i) - 0.5) + 0.1 * fbm(x, y, 28, 8.0, 2, fp)
     k_tone = k_tone * (1 - 0.35 * lines(along, kl, 0.01, fp)) * (1 - 0.2 * cover(0.02 - (d_curb - 0.28).abs(), fp))
     kerb = cover(0.3 - d_curb, fp)
-    return _mix(col, k_tone[:, None] * _rgb(0.95, 0.95, 0.97, x), kerb)
+    return _mix(col, k_tone[:, None] * rgb(0.95, 0.95, 0.97, x), kerb)
 
 
 def _lot(x, y, sx, sy, block, fp) -> Tensor:
     # grass with dirt patches and clover, at several scales
     mix = (0.6 + 1.2 * fbm(x, y, 31, 0.12, 3, fp)).clamp(0, 1)
     blades = fbm(x, y, 32, 4.0, 5, fp)
-    grass = (0.36 + 0.2 * blades + 0.1 * blobs(fbm(x, y, 33, 12.0, 2, fp), 0.3))[:, None] * _rgb(0.5, 0.72, 0.32, x)
+    grass = (0.36 + 0.2 * blades + 0.1 * blobs(fbm(x, y, 33, 12.0, 2, fp), 0.3))[:, None] * rgb(0.5, 0.72, 0.32, x)
     grass = grass * (1 + 0.25 * fbm(x, y, 34, 0.5, 2, fp))[:, None]
     dirt = (0.45 + 0.15 * fbm(x, y, 35, 5.0, 4, fp) + 0.15 * blobs(fbm(x, y, 36, 15.0, 2, fp), 0.4))[:, None] \
-        * _rgb(0.72, 0.62, 0.5, x)
+        * rgb(0.72, 0.62, 0.5, x)
     return _mix(dirt, grass, mix)
 
 
@@ -210,7 +211,7 @@ def facade(world: W.World, P: Tensor, N: Tensor, seed: Tensor, anchor: Tensor, s
     if len(r):
         x, y = P[r, 0], P[r, 1]
         t = 0.4 + 0.08 * fbm(x, y, 54, 0.3, 4, fp[r]) + 0.06 * fbm(x, y, 55, 5.0, 3, fp[r])
-        albedo[r] = t[:, None] * _rgb(1.0, 0.98, 0.95, P)
+        albedo[r] = t[:, None] * rgb(1.0, 0.98, 0.95, P)
     w = torch.nonzero(~roof)[:, 0]
     if len(w):
         face_y = N[w, 1].abs() > N[w, 0].abs()  # the wall faces ±y: it runs along x
@@ -306,7 +307,7 @@ def _wall(u, v, width, top, s, fp, emissive) -> tuple[Tensor, Tensor]:
     # drainpipes near both corners, rain streaks and grime near the ground
     pipe = cover(0.045 - (u - 0.3).abs(), fp) + cover(0.045 - (u - width + 0.3).abs(), fp)
     pipe = pipe.clamp(0, 1) * (_rand(s, 11) < 0.7)
-    col = _mix(col, _rgb(0.35, 0.35, 0.36, u) * (1 + 0.3 * cover(0.015 - (u - 0.28).abs(), fp))[:, None], pipe)
+    col = _mix(col, rgb(0.35, 0.35, 0.36, u) * (1 + 0.3 * cover(0.015 - (u - 0.28).abs(), fp))[:, None], pipe)
     streak = blobs(fbm(u * 6.0, v * 0.4, 60, 1.0, 3, fp * 6.0), 0.2, 0.2)
     under_sill = (fu.abs() < ww / 2) & (fv < -wh / 2) & (fv > -wh / 2 - 1.3) & in_facade
     grime = smooth01(1 - v / 0.8) * 0.3 + 0.2 * blobs(fbm(u, v, 61, 0.4, 3, fp), 0.3, 0.2)
@@ -327,13 +328,13 @@ def _wall(u, v, width, top, s, fp, emissive) -> tuple[Tensor, Tensor]:
     col = _mix(col, glass, inner)
     col = _mix(col, frame_col * (0.9 + 0.1 * fbm(u, v, 62, 4.0, 2, fp))[:, None], (frame + mullion).clamp(0, 1))
     refl = refl + g_refl * inner
-    emissive += lit[:, None] * inner[:, None] * _rgb(1.0, 0.83, 0.55, u)
+    emissive += lit[:, None] * inner[:, None] * rgb(1.0, 0.83, 0.55, u)
     sill = rect(fu, fv + wh / 2 + 0.05, ww / 2 + 0.09, 0.05, fp) * in_facade * (~is_glass)
-    col = _mix(col, (0.8 + 0.1 * fbm(u, v, 63, 3.0, 2, fp))[:, None] * _rgb(0.9, 0.88, 0.84, u), sill)
+    col = _mix(col, (0.8 + 0.1 * fbm(u, v, 63, 3.0, 2, fp))[:, None] * rgb(0.9, 0.88, 0.84, u), sill)
     col = col * (1 - 0.35 * rect(fu, fv + wh / 2 + 0.13, ww / 2 + 0.09, 0.025, fp) * in_facade * (~is_glass))[:, None]
     ac = rect(fu - ww * 0.2, fv + wh / 2 + 0.45, 0.35, 0.22, fp) * in_facade * (hash_cell(wseed, s, 64) < 0.1)
     ac_tex = 0.75 - 0.3 * lines(fv, 0.035, 0.012, fp) * rect(fu - ww * 0.2 - 0.1, fv + wh / 2 + 0.45, 0.15, 0.15, fp)
-    col = _mix(col, ac_tex[:, None] * _rgb(0.9, 0.9, 0.88, u), ac)
+    col = _mix(col, ac_tex[:, None] * rgb(0.9, 0.9, 0.88, u), ac)
     # shutters beside the windows of some plaster buildings
     shut = (rect(fu.abs() - ww / 2 - 0.25, fv, 0.22, wh / 2, fp) * in_facade
             * (style == _STYLES.index("plaster")) * (_rand(s, 14) < 0.5))
@@ -347,7 +348,7 @@ def _wall(u, v, width, top, s, fp, emissive) -> tuple[Tensor, Tensor]:
     col = _mix(col, rail_col, rail * bars)
     box_ = rect(fu, fv + wh / 2 + 0.12, ww / 2, 0.12, fp) * in_facade * (kind >= 0.14) * (kind < 0.26) * (~is_glass)
     flowers = blobs(fbm(u, v, 67, 9.0, 2, fp), 0.1, 0.15)
-    f_col = _mix(_rgb(0.2, 0.45, 0.15, u).expand_as(col), _palette(_CURTAINS, (hash_cell(wseed, s, 68) * 6).long(), u),
+    f_col = _mix(rgb(0.2, 0.45, 0.15, u).expand_as(col), _palette(_CURTAINS, (hash_cell(wseed, s, 68) * 6).long(), u),
                  flowers)
     col = _mix(col, f_col, box_)
     # mid-scale weathering with crisp edges, and street-level posters and graffiti
@@ -375,14 +376,14 @@ def _wall_decals(col, u, v, width, gf, s, fp, is_glass) -> Tensor:
     poster = rect(fu, pv, pw, ph, fp) * (h[0] < 0.22) * (u > 0.5) * (u < width - 0.5) * (~is_glass)
     blocks = hash_cell(torch.floor((fu + pw) / (pw * 0.7)), torch.floor((pv + ph) / (ph * 0.5)) + 11 * ci, 42)
     p_col = _palette(_SHOP, (blocks * 8 + 3 * h[4]).long(), u) * (0.7 + 0.3 * fbm(u, v, 43, 3.0, 2, fp))[:, None]
-    p_col = _mix(p_col, _rgb(0.95, 0.95, 0.92, u).expand_as(col),
+    p_col = _mix(p_col, rgb(0.95, 0.95, 0.92, u).expand_as(col),
                  glyphs(fu + pw, pv + ph * 0.2, 0.12, 0.17, ci + 97 * s, fp, 0.5) * (pv < ph * 0.55) * (pv > ph * 0.05))
     col = _mix(col, p_col, poster)
-    tag = blobs(fbm(u * 1.4, v * 2.0, 44, 1.2, 3, fp * 2.0), 0.25, 0.04) * (v < 2.2) * (v > 0.3) \
-        * (h[0] >= 0.22) * (h[0] < 0.45) * (~is_glass)
-    outline = blobs(fbm(u * 1.4, v * 2.0, 44, 1.2, 3, fp * 2.0), 0.17, 0.04) * (v < 2.2) * (v > 0.3) \
-        * (h[0] >= 0.22) * (h[0] < 0.45) * (~is_glass)
-    col = _mix(col, _rgb(0.08, 0.08, 0.1, u).expand_as(col), outline)
+    spray = fbm(u * 1.4, v * 2.0, 44, 1.2, 3, fp * 2.0)  # graffiti: one noise for the tag and its outline
+    zone = (v < 2.2) * (v > 0.3) * (h[0] >= 0.22) * (h[0] < 0.45) * (~is_glass)
+    tag = blobs(spray, 0.25, 0.04) * zone
+    outline = blobs(spray, 0.17, 0.04) * zone
+    col = _mix(col, rgb(0.08, 0.08, 0.1, u).expand_as(col), outline)
     return _mix(col, _palette(_SHOP, (h[4] * 8).long(), u) * 1.1, tag)
 
 
@@ -390,7 +391,7 @@ def _window_glass(fu, fv, ww, wh, u, v, wseed, fp, curtain_wall) -> tuple[Tensor
     """What a window shows: a dark room with curtains or blinds, and a reflection of the street."""
     z = torch.zeros_like(wseed)
     h = [hash_cell(wseed, z, 70, k) for k in range(8)]
-    room = (0.06 + 0.1 * h[0])[:, None] * _rgb(0.9, 0.95, 1.0, u)
+    room = (0.06 + 0.1 * h[0])[:, None] * rgb(0.9, 0.95, 1.0, u)
     # things inside (lamps, shelves, plants) as blurry blobs
     stuff = blobs(fbm(u + 13.0 * h[1], v, 71, 1.4, 3, fp), 0.25, 0.3)
     room = room * (1 + 2.5 * stuff * h[2])[:, None]
@@ -400,11 +401,11 @@ def _window_glass(fu, fv, ww, wh, u, v, wseed, fp, curtain_wall) -> tuple[Tensor
     c_col = _palette(_CURTAINS, (h[5] * 6).long(), u) * (0.85 + 0.15 * lines(fu, 0.09, 0.045, fp))[:, None]
     blind_lo = wh / 2 - wh * h[6]
     blind = cover(fv - blind_lo, fp) * (h[4] >= 0.55) * (h[4] < 0.85)
-    b_col = (0.75 - 0.25 * lines(fv, 0.05, 0.012, fp))[:, None] * _rgb(0.95, 0.93, 0.88, u)
+    b_col = (0.75 - 0.25 * lines(fv, 0.05, 0.012, fp))[:, None] * rgb(0.95, 0.93, 0.88, u)
     col = _mix(_mix(room, c_col, curtain), b_col, blind)
     # the street reflected in the pane: streaky, different in every window, stronger on office glass
     refl_tex = 0.25 + 0.25 * fbm(u * 0.7 + 31.0 * h[7], v * 1.5, 72, 0.6, 3, fp * 1.5)
-    tint = torch.where(curtain_wall[:, None], _rgb(0.55, 0.7, 0.75, u), _rgb(0.8, 0.85, 0.9, u))
+    tint = torch.where(curtain_wall[:, None], rgb(0.55, 0.7, 0.75, u), rgb(0.8, 0.85, 0.9, u))
     k = torch.where(curtain_wall, 0.55, 0.3) * (1 - 0.6 * torch.maximum(curtain, blind))
     col = _mix(col, refl_tex[:, None] * tint, k)
     lit = (h[0] > 0.55).float() * (0.6 + 0.4 * h[1])
@@ -425,7 +426,7 @@ def _ground_floor(col, refl, emissive, u, v, width, gf, s, fp, frame_col) -> tup
     sign_lo, sign_hi = gf - 0.95, gf - 0.25
     door_u = (unit / 2 - 0.8) * torch.where(hu[2] < 0.5, -1.0, 1.0)
     door = rect(fu - door_u, v - 1.1, 0.5, 1.1, fp) * inside
-    glass_col = (0.1 + 0.1 * hu[5])[:, None] * _rgb(0.9, 0.95, 1.0, u)
+    glass_col = (0.1 + 0.1 * hu[5])[:, None] * rgb(0.9, 0.95, 1.0, u)
     # shop: display glass from 0.6 m with goods behind, mullions, the door, the sign band
     display = rect(fu, v - (sign_lo + 0.5) / 2, unit / 2 - 0.3, (sign_lo - 0.7) / 2, fp) * inside * shop * (1 - door)
     goods = blobs(fbm(u * 1.3 + 7.0 * hu[3], v * 1.3, 81, 1.5, 3, fp * 1.3), 0.15, 0.25)
@@ -438,7 +439,7 @@ def _ground_floor(col, refl, emissive, u, v, width, gf, s, fp, frame_col) -> tup
     sign_bg = _palette(_SHOP, (hu[0] * 8).long(), u)
     ink = glyphs(u - 0.4 - unit * hu[1] * 0.2, v - sign_lo - 0.12, 0.32, 0.46, useed, fp) \
         * (v > sign_lo + 0.12) * (v < sign_lo + 0.58) * (fu.abs() < unit / 2 - 0.6)
-    ink_col = torch.where((sign_bg.sum(-1) > 1.5)[:, None], _rgb(0.1, 0.1, 0.12, u), _rgb(0.95, 0.95, 0.9, u))
+    ink_col = torch.where((sign_bg.sum(-1) > 1.5)[:, None], rgb(0.1, 0.1, 0.12, u), rgb(0.95, 0.95, 0.9, u))
     col = _mix(col, _mix(sign_bg, ink_col, ink), sign)
     # house: a panelled wooden door with a knob, and a barred window
     house = (~shop).float()
@@ -446,14 +447,14 @@ def _ground_floor(col, refl, emissive, u, v, width, gf, s, fp, frame_col) -> tup
                         (hu[6] * 4).long(), u)
     panels = rect(torch.remainder(fu - door_u + 0.5, 0.5) - 0.25, torch.remainder(v, 0.55) - 0.28, 0.17, 0.2, fp)
     door_tex = door_col * (0.8 + 0.25 * panels + 0.05 * fbm(u, v, 82, 6.0, 2, fp))[:, None]
-    door_tex = _mix(door_tex, _rgb(0.8, 0.7, 0.3, u), disc(fu - door_u + 0.35 * torch.sign(door_u), v - 1.0, 0.03, fp))
+    door_tex = _mix(door_tex, rgb(0.8, 0.7, 0.3, u), disc(fu - door_u + 0.35 * torch.sign(door_u), v - 1.0, 0.03, fp))
     col = _mix(col, door_tex, door * house)
     hwin = rect(fu + door_u * 0.3, v - 1.6, 0.55, 0.6, fp) * inside * house
     bars = lines(fu + door_u * 0.3, 0.15, 0.02, fp)
-    col = _mix(col, _mix(glass_col, _rgb(0.15, 0.15, 0.15, u).expand_as(glass_col), bars), hwin)
+    col = _mix(col, _mix(glass_col, rgb(0.15, 0.15, 0.15, u).expand_as(glass_col), bars), hwin)
     glazed = (display + door * shop + hwin).clamp(0, 1)
     refl = refl * (1 - glazed) + 0.2 * glazed
-    emissive += (display * (hu[5] > 0.3))[:, None] * _rgb(0.9, 0.8, 0.6, u) * 0.5 + sign[:, None] * sign_bg * 0.4
+    emissive += (display * (hu[5] > 0.3))[:, None] * rgb(0.9, 0.8, 0.6, u) * 0.5 + sign[:, None] * sign_bg * 0.4
     return col, refl
 
 
@@ -495,7 +496,7 @@ def vehicle(mat: Tensor, P: Tensor, N: Tensor, seed: Tensor, anchor: Tensor, siz
     handle = (rect(a - 0.02 * L, h - 0.78, 0.1, 0.025, fp) + rect(a + 0.27 * L, h - 0.78, 0.1, 0.025, fp)) * side
     col = col * (1 - 0.6 * seam.clamp(0, 1) - 0.3 * handle.clamp(0, 1))[:, None]
     sill = cover(0.28 - h, fp) * (~glass_box)
-    col = _mix(col, _rgb(0.08, 0.08, 0.09, P), sill * 0.8)
+    col = _mix(col, rgb(0.08, 0.08, 0.09, P), sill * 0.8)
     # wheels: tyre, rim with spokes, arch
     wx = torch.where(is_bus, L / 2 - 2.4, L / 2 - 0.85)
     du = torch.minimum((a - wx).abs(), (a + wx).abs())
@@ -505,20 +506,20 @@ def vehicle(mat: Tensor, P: Tensor, N: Tensor, seed: Tensor, anchor: Tensor, siz
     arch = cover(0.44 - rr, fp) * side
     tyre = cover(0.34 - rr, fp) * side
     rim = cover(0.2 - rr, fp) * side
-    col = _mix(col, _rgb(0.04, 0.04, 0.04, P), arch)
-    col = _mix(col, _rgb(0.09, 0.09, 0.09, P), tyre)
+    col = _mix(col, rgb(0.04, 0.04, 0.04, P), arch)
+    col = _mix(col, rgb(0.09, 0.09, 0.09, P), tyre)
     col = _mix(col, (0.55 + 0.3 * spokes * fade(0.05, fp) - 0.3 * disc(du, dv, 0.05, fp))[:, None]
-               * _rgb(0.9, 0.9, 0.92, P), rim)
+               * rgb(0.9, 0.9, 0.92, P), rim)
     # front and back: lights, grille, plate with characters
     ends = n_long & (~glass_box)
     lamp = rect(b.abs() - (Wd / 2 - 0.3), h - torch.where(is_bus, 0.6, 0.72), 0.17, 0.07, fp) * ends
-    lamp_col = torch.where(is_front[:, None], _rgb(0.95, 0.95, 0.9, P), _rgb(0.75, 0.05, 0.04, P))
+    lamp_col = torch.where(is_front[:, None], rgb(0.95, 0.95, 0.9, P), rgb(0.75, 0.05, 0.04, P))
     grille = rect(b, h - 0.55, Wd * 0.22, 0.1, fp) * is_front * (~glass_box)
-    col = _mix(col, (0.1 + 0.1 * lines(h, 0.04, 0.015, fp))[:, None] * _rgb(1, 1, 1, P), grille)
+    col = _mix(col, (0.1 + 0.1 * lines(h, 0.04, 0.015, fp))[:, None] * rgb(1, 1, 1, P), grille)
     col = _mix(col, lamp_col, lamp)
     plate = rect(b, h - 0.4, 0.26, 0.06, fp) * ends
     plate_ink = glyphs(b + 0.22, h - 0.36, 0.065, 0.1, vid, fp, 0.5) * rect(b, h - 0.4, 0.22, 0.05, fp)
-    col = _mix(col, _mix(_rgb(0.92, 0.92, 0.88, P).expand_as(col), _rgb(0.05, 0.05, 0.1, P).expand_as(col),
+    col = _mix(col, _mix(rgb(0.92, 0.92, 0.88, P).expand_as(col), rgb(0.05, 0.05, 0.1, P).expand_as(col),
                          plate_ink), plate)
     bumper = cover(0.06 - (h - 0.3).abs(), fp) * ends
     col = col * (1 - 0.5 * bumper)[:, None]
@@ -531,12 +532,12 @@ def vehicle(mat: Tensor, P: Tensor, N: Tensor, seed: Tensor, anchor: Tensor, siz
     g = (0.08 + 0.12 * smooth01(torch.where(glass_box, hg / 0.55, (h - body_h + 0.85) / 0.7))
          + 0.1 * fbm(a, h, 92, 1.0, 2, fp)
          + 0.05 * blobs(fbm(a, h, 93, 3.0, 2, fp), 0.3))
-    gcol = g[:, None] * _rgb(0.85, 0.92, 1.0, P)
+    gcol = g[:, None] * rgb(0.85, 0.92, 1.0, P)
     wmask = windowed.float() * (1 - torch.where(glass_box, pillar, bus_pillar))
     col = _mix(col, gcol, wmask)
     # bus destination display
     dest = rect(b, h - (body_h - 0.3), Wd * 0.3, 0.12, fp) * is_bus * is_front
-    col = _mix(col, _mix(_rgb(0.05, 0.05, 0.05, P).expand_as(col), _rgb(1.0, 0.6, 0.1, P).expand_as(col),
+    col = _mix(col, _mix(rgb(0.05, 0.05, 0.05, P).expand_as(col), rgb(1.0, 0.6, 0.1, P).expand_as(col),
                          glyphs(b + Wd * 0.3, h - body_h + 0.42, 0.1, 0.2, vid, fp, 0.5)), dest)
     refl = 0.12 * (~glass_box) * (N[:, 2].abs() > 0.5) + 0.3 * wmask + 0.05 * (~glass_box)
     return col, refl
@@ -555,11 +556,11 @@ def objects(mat: Tensor, P: Tensor, N: Tensor, seed: Tensor, anchor: Tensor, siz
     pole = (0.42 + 0.08 * fbm(arc, z, 63, 1.0, 4, fp) + 0.1 * blobs(fbm(arc, z, 64, 4.0, 2, fp), 0.35))
     sticker = rect(torch.remainder(arc, 0.4) - 0.2, torch.remainder(z, 0.9) - 0.45, 0.04, 0.06, fp) \
         * (hash_cell(torch.floor(arc / 0.4), torch.floor(z / 0.9) + seed, 65) < 0.2) * (z < 2.5)
-    pole_col = _mix(pole[:, None] * _rgb(1, 1, 1.05, P), _rgb(0.9, 0.85, 0.3, P), sticker)
+    pole_col = _mix(pole[:, None] * rgb(1, 1, 1.05, P), rgb(0.9, 0.85, 0.3, P), sticker)
     col = torch.where((mat == W.MAT_POLE)[:, None], pole_col, col)
     bark = 0.28 + 0.1 * fbm(arc * 3.0, z * 0.6, 66, 2.0, 4, fp * 3.0) \
         - 0.1 * blobs(fbm(arc * 4.0, z, 67, 3.0, 2, fp * 4.0), 0.3)
-    col = torch.where((mat == W.MAT_TRUNK)[:, None], bark[:, None] * _rgb(0.55, 0.42, 0.3, P), col)
+    col = torch.where((mat == W.MAT_TRUNK)[:, None], bark[:, None] * rgb(0.55, 0.42, 0.3, P), col)
     leaves = _foliage(x, y, z, seed, fp)
     col = torch.where((mat == W.MAT_CROWN)[:, None], leaves, col)
     col = torch.where((mat == W.MAT_HEDGE)[:, None], leaves * 0.8, col)
@@ -575,7 +576,7 @@ def _foliage(x, y, z, seed, fp) -> Tensor:
     clump = blobs(fbm(x, y, 70, 3.0, 3, fp, z=z), 0.05, 0.2)
     t = 0.2 + 0.12 * big + 0.16 * leaf + 0.14 * clump
     hue = hash_cell(seed, seed * 0, 71)
-    return t[:, None] * _mix(_rgb(0.45, 0.72, 0.28, x).expand(len(x), 3), _rgb(0.6, 0.7, 0.3, x).expand(len(x), 3),
+    return t[:, None] * _mix(rgb(0.45, 0.72, 0.28, x).expand(len(x), 3), rgb(0.6, 0.7, 0.3, x).expand(len(x), 3),
                              hue)
 
 
@@ -588,7 +589,7 @@ def _sign(P, N, seed, anchor, size, fp) -> Tensor:
     fv = P[:, 2] - centre[:, 2]
     half_w = torch.where(face_x, size[:, 1], size[:, 0]) / 2
     half_h = size[:, 2] / 2
-    metal = (0.55 + 0.05 * fbm(fu, fv, 73, 3.0, 2, fp))[:, None] * _rgb(1, 1, 1, P)
+    metal = (0.55 + 0.05 * fbm(fu, fv, 73, 3.0, 2, fp))[:, None] * rgb(1, 1, 1, P)
     face = N[:, 2].abs() < 0.5
     z = torch.zeros_like(sid)
     shape = (hash_cell(sid, z, 74) * 3).long()
@@ -596,14 +597,14 @@ def _sign(P, N, seed, anchor, size, fp) -> Tensor:
     # traffic sign: a round red-ringed sign with numbers, a rectangle with text, or a warning diamond
     r = torch.minimum(half_w, half_h) * 0.95
     ring = disc(fu, fv, r, fp) - disc(fu, fv, r * 0.75, fp)
-    round_ = _mix(_mix(metal, _rgb(0.95, 0.95, 0.95, P).expand_as(metal), disc(fu, fv, r, fp)),
-                  _rgb(0.8, 0.08, 0.08, P).expand_as(metal), ring)
-    round_ = _mix(round_, _rgb(0.05, 0.05, 0.05, P).expand_as(metal),
+    round_ = _mix(_mix(metal, rgb(0.95, 0.95, 0.95, P).expand_as(metal), disc(fu, fv, r, fp)),
+                  rgb(0.8, 0.08, 0.08, P).expand_as(metal), ring)
+    round_ = _mix(round_, rgb(0.05, 0.05, 0.05, P).expand_as(metal),
                   glyphs(fu + r * 0.45, fv + r * 0.3, r * 0.45, r * 0.6, sid, fp, 0.55) * disc(fu, fv, r * 0.6, fp))
     txt = glyphs(fu + half_w, fv + half_h, 0.09, 0.14, sid, fp, 0.5) * rect(fu, fv, half_w - 0.05, half_h - 0.05, fp)
-    plate = _mix(bg.expand_as(metal), _rgb(0.95, 0.95, 0.95, P).expand_as(metal), txt)
+    plate = _mix(bg.expand_as(metal), rgb(0.95, 0.95, 0.95, P).expand_as(metal), txt)
     dia = cover(r - fu.abs() - fv.abs(), fp)
-    warn = _mix(metal, _mix(_rgb(0.95, 0.8, 0.1, P).expand_as(metal), _rgb(0.05, 0.05, 0.05, P).expand_as(metal),
+    warn = _mix(metal, _mix(rgb(0.95, 0.8, 0.1, P).expand_as(metal), rgb(0.05, 0.05, 0.05, P).expand_as(metal),
                             cover(r * 0.85 - fu.abs() - fv.abs(), fp) - cover(r * 0.75 - fu.abs() - fv.abs(), fp)),
                 dia)
     traffic = torch.where((shape == 0)[:, None], round_, torch.where((shape == 1)[:, None], plate, warn))
@@ -613,8 +614,8 @@ def _sign(P, N, seed, anchor, size, fp) -> Tensor:
                    bg, rect(fu, fv - 0.15, 0.15, 0.1, fp))
     blocks = hash_cell(torch.floor((fu + 1.0) / 0.35), torch.floor((fv + 2.0) / 0.5) + 7 * sid, 76)
     ad = _palette(_SHOP, (blocks * 8).long(), P) * (0.6 + 0.4 * fbm(fu, fv, 77, 2.0, 2, fp).abs())[:, None]
-    ad = _mix(ad, _rgb(0.97, 0.97, 0.95, P).expand_as(ad),
+    ad = _mix(ad, rgb(0.97, 0.97, 0.95, P).expand_as(ad),
               glyphs(fu + half_w, fv - 0.2, 0.16, 0.24, sid, fp, 0.5) * (fv > 0.25) * (fv < 0.7))
-    board = _mix(_rgb(0.2, 0.2, 0.22, P).expand_as(ad), ad, rect(fu, fv - 0.25, half_w - 0.08, 0.75, fp))
+    board = _mix(rgb(0.2, 0.2, 0.22, P).expand_as(ad), ad, rect(fu, fv - 0.25, half_w - 0.08, 0.75, fp))
     col = torch.where((kind == 0)[:, None], traffic, torch.where((kind == 1)[:, None], bin_col, board))
     return torch.where(face[:, None], col, metal)

@@ -23,15 +23,10 @@ from rubik_dataset.world import materials as M
 from rubik_dataset.world import raycast as RC
 from rubik_dataset.world import scene as W
 from rubik_dataset.world import traffic as TR
-from rubik_dataset.world.noise import fbm, hash_cell, value_noise
+from rubik_dataset.world.noise import fbm
 
 Tensor = torch.Tensor
-__all__ = ["Rendered", "camera_rays", "render_camera", "trace", "shade", "sky_color", "fbm", "hash_cell",
-           "value_noise"]
-
-
-def _rgb(r, g, b, like: Tensor) -> Tensor:
-    return torch.tensor([r, g, b], dtype=torch.float32, device=like.device)
+__all__ = ["Rendered", "camera_rays", "render_camera", "trace", "shade", "sky_color"]
 
 
 # --------------------------------------------------------------------------- light
@@ -40,20 +35,20 @@ def sky_color(world: W.World, d: Tensor) -> Tensor:
     dz = d[:, 2].clamp(-1, 1)
     el = dz.clamp_min(0).sqrt()[:, None]
     if world.weather == "night":
-        return (0.004 + 0.006 * (1 - el)) * _rgb(0.6, 0.7, 1.0, d)
+        return (0.004 + 0.006 * (1 - el)) * M.rgb(0.6, 0.7, 1.0, d)
     if world.weather in ("rain", "overcast"):
-        horizon, zenith = _rgb(0.5, 0.52, 0.55, d), _rgb(0.3, 0.32, 0.36, d)
+        horizon, zenith = M.rgb(0.5, 0.52, 0.55, d), M.rgb(0.3, 0.32, 0.36, d)
     else:
-        horizon, zenith = _rgb(0.62, 0.72, 0.85, d), _rgb(0.1, 0.24, 0.62, d)
+        horizon, zenith = M.rgb(0.62, 0.72, 0.85, d), M.rgb(0.1, 0.24, 0.62, d)
     col = horizon * (1 - el) + zenith * el
     k = 1.0 / dz.clamp_min(0.05)  # clouds on a plane far above: soft, low contrast
     cl = fbm(d[:, 0] * k, d[:, 1] * k, 71, 0.8, 4, torch.full_like(dz, 1e-3))
     col = col + (0.12 * cl.clamp_min(0) * (dz > 0))[:, None]
     sun = torch.tensor(world.sun, dtype=torch.float32, device=d.device)
     if world.weather == "clear":  # a glow around the sun (seen in reflections)
-        col = col + (2.0 * ((d @ sun).clamp_min(0) ** 64))[:, None] * _rgb(1.0, 0.9, 0.75, d)
+        col = col + (2.0 * ((d @ sun).clamp_min(0) ** 64))[:, None] * M.rgb(1.0, 0.9, 0.75, d)
     below = (dz < 0)[:, None]
-    return torch.where(below, _rgb(0.08, 0.08, 0.08, d).expand_as(col), col)
+    return torch.where(below, M.rgb(0.08, 0.08, 0.08, d).expand_as(col), col)
 
 
 def street_reflection(world: W.World, d: Tensor, P: Tensor) -> Tensor:
@@ -62,7 +57,7 @@ def street_reflection(world: W.World, d: Tensor, P: Tensor) -> Tensor:
     sky = sky_color(world, d)
     dz = d[:, 2]
     walls = (0.035 + 0.03 * fbm(P[:, 0] + P[:, 1] + 8.0 * d[:, 0], 5.0 * dz, 74, 0.8, 2,
-                                torch.full_like(dz, 1e-3)))[:, None] * _rgb(1.0, 0.98, 0.95, d)
+                                torch.full_like(dz, 1e-3)))[:, None] * M.rgb(1.0, 0.98, 0.95, d)
     if world.weather == "night":
         walls = walls * 0.1
     w = ((0.26 - dz) / 0.12).clamp(0, 1)[:, None] * (dz > -0.02)[:, None]
@@ -115,13 +110,13 @@ def shade(world: W.World, hit: RC.Hit, o: Tensor, d: Tensor, focal: float) -> Te
     occl = 1 - 0.35 * torch.exp(-(P[:, 2] - world.terrain.lo) / 1.0) * (N[:, 2].abs() < 0.5).float()
     if world.weather == "clear":
         light = 0.28 + 0.32 * sky_term + 1.6 * lam
-        haze_d, haze_c = 450.0, _rgb(0.55, 0.65, 0.78, P)
+        haze_d, haze_c = 450.0, M.rgb(0.55, 0.65, 0.78, P)
     elif world.weather == "night":
         light = 0.012 + 0.008 * sky_term + 0.01 * lam
-        haze_d, haze_c = 200.0, _rgb(0.004, 0.005, 0.008, P)
+        haze_d, haze_c = 200.0, M.rgb(0.004, 0.005, 0.008, P)
     else:
         light = 0.45 + 0.4 * sky_term
-        haze_d, haze_c = 140.0 if world.weather == "rain" else 250.0, _rgb(0.45, 0.47, 0.5, P)
+        haze_d, haze_c = 140.0 if world.weather == "rain" else 250.0, M.rgb(0.45, 0.47, 0.5, P)
     col = a_lin * (light * occl)[:, None]
     # mirror reflection of the sky (Schlick Fresnel on top of each material's reflectivity)
     r_idx = torch.nonzero(refl > 0)[:, 0]

@@ -304,19 +304,6 @@ class World:
     sun: np.ndarray         # unit vector towards the sun (world frame)
     traffic: object = None  # traffic.Traffic: vehicles added per frame (traffic.world_at), not static geometry
 
-    def ground_class(self, x, y):
-        """0 road, 1 sidewalk, 2 lot (torch or NumPy); plus distances to the nearest street centre lines."""
-        lib = torch if isinstance(x, torch.Tensor) else np
-        xs = lib.as_tensor(self.xs, dtype=x.dtype, device=x.device) if lib is torch else self.xs
-        ys = lib.as_tensor(self.ys, dtype=y.dtype, device=y.device) if lib is torch else self.ys
-        dx = lib.abs(x[..., None] - xs).min(-1)
-        dy = lib.abs(y[..., None] - ys).min(-1)
-        if lib is torch:
-            dx, dy = dx.values, dy.values
-        d = lib.minimum(dx, dy)
-        cls = lib.where(d < ROAD_HALF, 0, lib.where(d < ROAD_HALF + SIDEWALK, 1, 2))
-        return cls, dx, dy
-
 
 def _block_buildings(b: _Builder, rng, x0, x1, y0, y1, seed_base):
     """Rows of buildings along the four street-facing sides of the lot [x0,x1]×[y0,y1]."""
