@@ -32,8 +32,10 @@ Steps:
      across) + true poses: what depth noise does (normals left exact).
 
 Exact visibility has no normal test: a surface facing away from camera 2 is hidden by the
-object it belongs to. The world is static (parked cars, buildings, poles, trees): there are
-no moving objects in it. Results: a table per preset, `--json` (default
+object it belongs to. Each image is cast in the world as it is at its timestamp (the moving
+traffic placed by `traffic.world_at`, as the renderer places it): a point of image 1 on a
+car that has moved by the time of image 2 is not co-visible, since camera 2 then finds no
+surface within the tolerance of it. Results: a table per preset, `--json` (default
 benchmarks/results/fidelity.json).
 """
 from __future__ import annotations
@@ -59,10 +61,11 @@ from rubik_dataset.builder.depth.noise import seed_for, smooth_field
 from rubik_dataset.builder.depth.stage import load_depth
 from rubik_dataset.builder.sample import box_criteria
 from rubik_dataset.covisibility import COVISIBLE, LabelOptions, pair_criteria
-from rubik_dataset.geometry import relative_pose
+from rubik_dataset.geometry import relative_pose, rotation_error_deg
 from rubik_dataset.testing import TEST_CONFIG, TEST_PRESET
 from rubik_dataset.world import raycast as RC
 from rubik_dataset.world import synth
+from rubik_dataset.world import traffic as TR
 from rubik_dataset.world.plan import TERRAIN_AMPLITUDE_M, plan_scene
 from rubik_dataset.world.render import camera_rays
 
@@ -70,18 +73,15 @@ OUTSIDE, OCCLUDED, NO_DEPTH = 0, 1, 3
 
 
 # --------------------------------------------------------------------------- exact visibility
-def _empty_hit() -> RC.Hit:
-    z = lambda *s, dt=torch.float64: torch.zeros((0,) + s, dtype=dt)  # noqa: E731
-    return RC.Hit(z(), z(3), z(dt=torch.int64), z(dt=torch.int64), z(3))
-
-
 def cast(world, origin: np.ndarray, dirs: torch.Tensor, K: np.ndarray, cam_from_world: np.ndarray,
          uv: np.ndarray, tile: int = 64) -> RC.Hit:
     """First hits of unit rays (R, 3) from one camera centre, `uv` (R, 2) their pixel positions
     in that camera: the objects are culled per `tile`×`tile` pixel tile to the tile's pyramid
     (`cull_frustum`, exact, as the renderer does), then the terrain is cast for all rays."""
-    if len(dirs) == 0:
-        return _empty_hit()
+    if len(dirs) == 0:  # the fields' shapes and dtypes, from one ray
+        one = cast(world, origin, torch.tensor([[0.0, 0.0, 1.0]], dtype=torch.float64), K, cam_from_world,
+                   np.zeros((1, 2)), tile)
+        return RC.Hit(**{f.name: getattr(one, f.name)[:0] for f in dataclasses.fields(RC.Hit)})
     o = torch.as_tensor(origin, dtype=torch.float64).expand_as(dirs).contiguous()
     Kinv = np.linalg.inv(np.asarray(K, np.float64))
     Rt = np.asarray(cam_from_world, np.float64)[:3, :3].T
@@ -90,10 +90,8 @@ def cast(world, origin: np.ndarray, dirs: torch.Tensor, K: np.ndarray, cam_from_
     order = np.argsort(key, kind="stable")
     keys, starts = np.unique(key[order], return_index=True)
     ends = np.append(starts[1:], len(order))
-    n = len(dirs)
-    f64, i64 = torch.float64, torch.int64
-    best = RC.Hit(torch.full((n,), math.inf, dtype=f64), torch.zeros((n, 3), dtype=f64), torch.zeros(n, dtype=i64),
-                  torch.zeros(n, dtype=i64), torch.zeros((n, 3), dtype=f64))
+    fields = [f.name for f in dataclasses.fields(RC.Hit)]
+    best = None  # every ray is in exactly one tile, so every row is written
     for k, a, b in zip(keys, starts, ends):
         tx, ty = k % 100003, k // 100003
         u0, u1 = tx * tile - 0.5, (tx + 1) * tile - 0.5   # the tile's pixel rectangle (continuous)
@@ -102,7 +100,9 @@ def cast(world, origin: np.ndarray, dirs: torch.Tensor, K: np.ndarray, cam_from_
         vis = RC.cull_frustum(world, np.asarray(origin, np.float64), corners)
         rows = torch.as_tensor(order[a:b])
         h = RC.intersect(world, o[rows], dirs[rows], vis, terrain=False)
-        for f in ("t", "normal", "mat", "seed", "anchor"):
+        if best is None:
+            best = RC.Hit(**{f: getattr(h, f).new_empty((len(dirs),) + getattr(h, f).shape[1:]) for f in fields})
+        for f in fields:
             getattr(best, f)[rows] = getattr(h, f)
     return RC.intersect_terrain(world, o, dirs, best)
 
@@ -148,7 +148,9 @@ def visible_from(world, X: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray
             t = cast(world, c, torch.from_numpy(dirs), K, T, uv).t.numpy()
         else:
             t = np.asarray(hit_fn(c, dirs))
-        seen = t >= dist - np.maximum(tol_abs, tol_rel * dist)
+        # the first hit is X itself (within the tolerance): not before it (hidden), not beyond it
+        # (nothing there at this camera's time: an object that has moved)
+        seen = np.abs(t - dist) <= np.maximum(tol_abs, tol_rel * dist)
         sub[inside] = np.where(seen, COVISIBLE, OCCLUDED)
     lab[ok] = sub
     return lab
@@ -193,12 +195,18 @@ def make_world(args, work: Path) -> tuple[Path, dict]:
     return root, worlds
 
 
+def at(worlds: dict, truth_row: dict):
+    """The world of an image as its camera saw it: static geometry plus the traffic at its timestamp."""
+    return TR.world_at(worlds[truth_row["scene"]], int(truth_row["timestamp"]))
+
+
 def check_world(root: Path, worlds: dict, truth: dict) -> float:
     """Largest relative difference between the truth depth and a ray cast of the rebuilt
     geometry, on a 32×18 pixel grid of the first image of each scene."""
     worst = 0.0
-    for scene, world in worlds.items():
+    for scene in worlds:
         row = next(r for r in truth.values() if r["scene"] == scene)
+        world = at(worlds, row)
         D = np.load(root / "truth" / row["depth"])
         H, W = D.shape
         K = np.asarray(row["K"])
@@ -286,18 +294,18 @@ def evaluate(rows: list[dict], worlds: dict, truth: dict, cache: Path, args, exa
     t_exact = t_label = 0.0
     for r in rows:
         t0 = time.perf_counter()
-        world = worlds[r["scene"]]
         names = (r["image1"], r["image2"])
+        world = [at(worlds, truth[n]) for n in names]  # each camera's world at its own timestamp
         Tt = [np.asarray(truth[n]["cam_from_world"], np.float64) for n in names]
         Kw = [working_intrinsics(truth[n]["K"], (r[f"width{s}"], r[f"height{s}"]), (W, H)) for n, s in zip(names, "12")]
         for n, K, T in zip(names, Kw, Tt):
             if n not in surf_memo:
-                surf_memo[n] = surface(world, K, T, W, H)
+                surf_memo[n] = surface(world[names.index(n)], K, T, W, H)
         (X1, Z1, N1), (X2, Z2, N2) = surf_memo[names[0]], surf_memo[names[1]]
         key = names
         if key not in exact_memo:
-            lab1 = visible_from(world, X1, Kw[1], Tt[1], W, H, args.tol_abs, args.tol_rel).reshape(H, W)
-            lab2 = visible_from(world, X2, Kw[0], Tt[0], W, H, args.tol_abs, args.tol_rel).reshape(H, W)
+            lab1 = visible_from(world[1], X1, Kw[1], Tt[1], W, H, args.tol_abs, args.tol_rel).reshape(H, W)
+            lab2 = visible_from(world[0], X2, Kw[0], Tt[0], W, H, args.tol_abs, args.tol_rel).reshape(H, W)
             crit = exact_criteria(X1, X2, lab1, lab2, Tt[0], Tt[1])
             exact_memo[key] = (lab1 == COVISIBLE, lab2 == COVISIBLE, crit,
                                int(box_criteria(*([c] for c in crit), boxes)["box"][0]))
@@ -318,8 +326,7 @@ def evaluate(rows: list[dict], worlds: dict, truth: dict, cache: Path, args, exa
         Krel = [m.K for m in rec_maps]
         T_true = np.asarray(relative_pose(Tt[0], Tt[1]))
         T_lift = np.asarray(relative_pose(np.asarray(r["cam1_from_world"]), np.asarray(r["cam2_from_world"])))
-        dR = T_lift[:3, :3] @ T_true[:3, :3].T
-        rec["lift_rot_err_deg"] = float(np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1))))
+        rec["lift_rot_err_deg"] = float(rotation_error_deg(T_lift[:3, :3], T_true[:3, :3]))
         rec["lift_trans_err_m"] = float(np.linalg.norm(T_lift[:3, 3] - T_true[:3, 3]))
         Zx = [np.where(np.isfinite(z), z, np.nan).astype(np.float32) for z in (Z1, Z2)]
         Nx = [N1.astype(np.float32), N2.astype(np.float32)]

@@ -6,6 +6,7 @@ import math
 from pathlib import Path
 
 import numpy as np
+import torch
 
 _SPEC = importlib.util.spec_from_file_location(
     "bench_fidelity", Path(__file__).resolve().parents[1] / "benchmarks" / "bench_fidelity.py")
@@ -69,3 +70,32 @@ def test_iou():
     b[0, 0] = True
     assert bench.iou(a, a, a, a) == 1.0
     assert bench.iou(b, a, b, b) == 0.5
+
+
+def test_a_point_with_nothing_at_it_is_not_covisible():
+    """Camera 2 finds no surface at X (the car X was on has moved by its timestamp; here: the
+    wall is gone): X is not co-visible, as it is not when something stands before it."""
+    X = _wall_points()
+    gone = bench.visible_from(None, X, K, np.eye(4), W, H, hit_fn=lambda c, d: np.full(len(d), np.inf))
+    assert set(np.unique(gone)) == {1}
+    beyond = bench.visible_from(None, X, K, np.eye(4), W, H, hit_fn=lambda c, d: 1.1 * _hits(c, d))
+    assert set(np.unique(beyond)) == {1}  # the first surface 10 % behind X: X is not there
+
+
+def test_cast_reproduces_the_truth_depth_of_a_world_with_traffic(tmp_path):
+    """The benchmark's exact cast, in each image's world at its timestamp (moving traffic
+    included), gives the world's own truth depth: what `check_world` asserts before a run."""
+    import pyarrow.parquet as pq
+
+    from rubik_dataset.world import synth
+    from rubik_dataset.world.plan import plan_scene
+
+    root = synth.main(tmp_path / "w", scenes=1, seed=0, width=96, height=54, duration=0.5, workers=1,
+                      progress=False)
+    truth = {r["filename"]: r for r in pq.read_table(root / "truth" / "cameras.parquet").to_pylist()}
+    plan = plan_scene(0, 0, 0.5, 12, 2.0)
+    assert plan.world.traffic is not None and plan.world.traffic.movers
+    assert bench.check_world(root, {plan.name: plan.world}, truth) < 1e-6
+    empty = bench.cast(plan.world, np.zeros(3), torch.zeros((0, 3), dtype=torch.float64), K, np.eye(4),
+                       np.zeros((0, 2)))
+    assert empty.t.shape == (0,) and empty.size.shape == (0, 3)
