@@ -195,6 +195,11 @@ def make_world(args, work: Path) -> tuple[Path, dict]:
     return root, worlds
 
 
+def moving_vehicles(worlds: dict) -> int:
+    """Moving vehicles of the rebuilt scenes (placed per image by `at`)."""
+    return sum(len(getattr(w.traffic, "movers", ()) or ()) for w in worlds.values())
+
+
 def at(worlds: dict, truth_row: dict):
     """The world of an image as its camera saw it: static geometry plus the traffic at its timestamp."""
     return TR.world_at(worlds[truth_row["scene"]], int(truth_row["timestamp"]))
@@ -403,7 +408,8 @@ def published_summary(results: dict) -> dict:
     return {"source": "benchmarks/bench_fidelity.py (benchmarks/results/fidelity.json)",
             "world": {"scenes": results["scenes"], "seed": results["seed"], "size": results["synth_size"],
                       "duration_s": results["duration_s"], "maps": results["resolution"], "depth": "truth",
-                      "static": True},  # exact visibility is cast through a static world (no traffic)
+                      # cast with the traffic at each image's time (0: a static world, as before 2aa8587)
+                      "moving_vehicles": results.get("moving_vehicles", 0)},
             "presets": presets}
 
 
@@ -447,7 +453,8 @@ def main(argv=None) -> int:
     results = {"machine": f"{platform.machine()}, {torch.get_num_threads()} torch threads", "world": str(root),
                "scenes": args.scenes, "seed": args.seed, "synth_size": list(args.synth_size),
                "duration_s": args.duration, "resolution": list(args.resolution), "noise_sigma": args.noise,
-               "tol_abs_m": args.tol_abs, "tol_rel": args.tol_rel, "world_check_rel": err, "releases": {}}
+               "tol_abs_m": args.tol_abs, "tol_rel": args.tol_rel, "world_check_rel": err,
+               "moving_vehicles": moving_vehicles(worlds), "releases": {}}
     exact_memo: dict = {}   # exact masks of each image pair and surfaces of each image, shared by the releases
     surf_memo: dict = {}
     for labels in [x for x in args.labels.split(",") if x]:

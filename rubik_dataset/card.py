@@ -180,13 +180,15 @@ def fidelity_text(labels: str, fidelity: dict | None = None) -> str:
     return (f"How far these labels are from exact visibility, measured by `{fid['source'].split()[0]}` on the "
             f"embedded world where visibility is known exactly (ray cast; {w['scenes']} scene, "
             f"{w['size'][0]}×{w['size'][1]} images, maps at {w['maps'][0]}×{w['maps'][1]}, exact depth"
-            f"{', a static scene' if w.get('static') else ''}; {this['n_pairs']} released pairs): with the "
+            + (f", {w['moving_vehicles']} moving vehicles placed at each image's time" if w.get("moving_vehicles")
+               else ", a static scene")
+            + f"; {this['n_pairs']} released pairs): with the "
             f"`{labels}` test **{rel['box_agreement_pct']:g} %** of released pairs are in the box exact visibility "
             f"gives (median co-visible IoU {rel['median_iou']:g}"
             + "".join(f"; {o}" for o in others)
             + (f"; with 2 % smooth noise on the depth maps: {noise['box_agreement_pct']:g} %" if noise else "")
             + "). A property of the label method, not a measurement of this release: estimated depth and "
-            "real scenes (moving objects) move more pairs across box edges; `box_stability` measures it per pair.")
+            "the errors of real scenes move more pairs across box edges; `box_stability` measures it per pair.")
 
 
 def eval_depth_text(n_maps: int, info: dict | None, stored_bytes: int = 0) -> str:
